@@ -30,13 +30,14 @@ import torch.optim as optim
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 
-# Checkpoint schedule per env: (updates between checkpoints, number of checkpoints). Chosen so that
-# the paper's stages (worst 9/12/24, 9/12/18, 12/40 trajectories) have best-demo distances of the
-# same order as paper Table 5, and later checkpoints give better trajectories for extrapolation.
+# Checkpoint schedule per env: (updates between checkpoints, number of checkpoints). HalfCheetah and
+# Hopper: the paper's stages (worst 9/12/24, 9/12/18 trajectories) then have best-demo distances within
+# 2x of paper Table 5, and later checkpoints give better trajectories for extrapolation. Ant: this
+# schedule does not reach Table 5's qualities yet (stage 1 too good, stage 2 too poor; see README).
 SCHEDULES = {
-    "HalfCheetah-v5": (4, 40),
-    "Hopper-v5": (2, 30),
-    "Ant-v5": (4, 60),
+    "HalfCheetah-v5": (5, 50),
+    "Hopper-v5": (5, 40),
+    "Ant-v5": (20, 50),
 }
 FORMAT_VERSION = 1
 
@@ -48,17 +49,19 @@ class Args:
     seed: int = 1
     """seed of the PPO run and of the demo rollouts"""
     checkpoint_every: Optional[int] = None
-    """PPO updates between two policy checkpoints (default: the env's entry in SCHEDULES)"""
+    """PPO updates between two policy checkpoints; None: the env's entry in SCHEDULES"""
     num_checkpoints: Optional[int] = None
-    """number of checkpoints; training stops after the last (default: the env's entry in SCHEDULES)"""
+    """number of checkpoints, training stops at the last; None: the env's entry in SCHEDULES"""
     min_demo_steps: int = 1000
     """each checkpoint is rolled out for full episodes until at least this many steps"""
     out: Optional[str] = None
-    """demo file to write (default: demos/<env>.npz)"""
+    """demo file to write; None: demos/<env>.npz"""
     run_name: Optional[str] = None
-    """TensorBoard / checkpoint folder under runs/ (default: gen_demos__<env>__<seed>)"""
+    """TensorBoard and checkpoint folder under runs/; None: gen_demos__<env>__<seed>"""
     torch_deterministic: bool = True
     """torch.backends.cudnn.deterministic"""
+    resume: bool = False
+    """continue runs/<run_name> from its last checkpoint (the episode then in progress starts afresh)"""
 
     # PPO (SPEC §2: Baselines / CleanRL ppo_continuous_action defaults)
     num_envs: int = 1
@@ -85,9 +88,16 @@ class Args:
     """gradient clipping"""
 
 
+
+def silence_settotalmass_warning():
+    """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
+    warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
+    mujoco.set_mju_user_warning(lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr))
+
 def make_env(env_id):
+    # no ClipAction wrapper: actions are clipped explicitly, so the demo file stores the applied action
     def thunk():
-        return gym.wrappers.ClipAction(gym.make(env_id))
+        return gym.make(env_id)
 
     return thunk
 
@@ -219,6 +229,7 @@ def save_demo_file(path, trajectories, checkpoints, meta):
 
 def main():
     args = tyro.cli(Args)
+    silence_settotalmass_warning()
     if args.env not in gym.registry:
         sys.exit(f"error: unknown env '{args.env}'; use a Gymnasium MuJoCo id such as HalfCheetah-v5, Hopper-v5, Ant-v5")
     default_every, default_count = SCHEDULES.get(args.env, (5, 40))
@@ -230,6 +241,9 @@ def main():
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
 
+    resume_path = os.path.join("runs", run_name, "resume.pt")
+    if args.resume and not os.path.exists(resume_path):
+        sys.exit(f"error: --resume: no checkpoint {resume_path}; pass the --run-name of the run to continue")
     writer = SummaryWriter(f"runs/{run_name}")
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     ckpt_dir = os.path.join("runs", run_name, "checkpoints")
@@ -246,6 +260,7 @@ def main():
     )
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
+    act_low, act_high = envs.single_action_space.low, envs.single_action_space.high
     agent = Agent(obs_dim, act_dim)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
     obs_rms, return_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())
@@ -258,17 +273,30 @@ def main():
     done_buf = torch.zeros((args.num_steps, args.num_envs))
     val_buf = torch.zeros((args.num_steps, args.num_envs))
 
-    raw_obs, _ = envs.reset(seed=args.seed)
-    obs_rms.update(raw_obs)
+    trajectories, checkpoints = [], []
+    first_update, global_step = 1, 0
+    if args.resume:
+        state = torch.load(resume_path, map_location="cpu", weights_only=False)
+        agent.load_state_dict(state["agent"])
+        optimizer.load_state_dict(state["optimizer"])
+        obs_rms.load_state_dict(state["obs_rms"])
+        return_rms.load_state_dict(state["return_rms"])
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+        trajectories, checkpoints = state["trajectories"], state["checkpoints"]
+        first_update, global_step = state["update"] + 1, state["global_step"]
+        print(f"resumed at update {first_update} with {len(checkpoints)} demos")
+    raw_obs, _ = envs.reset(seed=args.seed if first_update == 1 else args.seed + first_update)
+    if first_update == 1:
+        obs_rms.update(raw_obs)
     next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), dtype=torch.float32)
     next_done = torch.zeros(args.num_envs)
     episode_return, episode_length = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64)
-    trajectories, checkpoints = [], []
-    global_step, start_time = 0, time.time()
+    start_step, start_time = global_step, time.time()
     print(f"PPO on {args.env}: {num_updates} updates ({num_updates * batch_size:,} steps), "
           f"checkpoint every {checkpoint_every} updates -> {num_checkpoints} demos", flush=True)
 
-    for update in range(1, num_updates + 1):
+    for update in range(first_update, num_updates + 1):
         optimizer.param_groups[0]["lr"] = (1.0 - (update - 1.0) / num_updates) * args.learning_rate
         for step in range(args.num_steps):
             global_step += args.num_envs
@@ -276,7 +304,7 @@ def main():
             with torch.no_grad():
                 action, logprob, _, value = agent.get_action_and_value(next_obs)
             val_buf[step], act_buf[step], logp_buf[step] = value.flatten(), action, logprob
-            raw_obs, reward, terminated, truncated, infos = envs.step(action.numpy())
+            raw_obs, reward, terminated, truncated, infos = envs.step(np.clip(action.numpy(), act_low, act_high))
             done = terminated | truncated
             episode_return += reward
             episode_length += 1
@@ -333,7 +361,8 @@ def main():
         writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
         writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
         writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
-        writer.add_scalar("charts/SPS", int(global_step / (time.time() - start_time)), global_step)
+        sps = int((global_step - start_step) / (time.time() - start_time))
+        writer.add_scalar("charts/SPS", sps, global_step)
 
         if update % checkpoint_every == 0:
             torch.save({"agent": agent.state_dict(), "obs_rms": obs_rms.state_dict(), "update": update,
@@ -344,7 +373,13 @@ def main():
             checkpoints.append(update)
             writer.add_scalar("demos/return", demo["return"], update)
             writer.add_scalar("demos/distance", demo["distance"], update)
-            print(f"update {update:4d}/{num_updates} step {global_step:8,d} SPS {int(global_step / (time.time() - start_time)):5d} "
+            state = {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "obs_rms": obs_rms.state_dict(),
+                     "return_rms": return_rms.state_dict(), "torch_rng": torch.get_rng_state(),
+                     "numpy_rng": np.random.get_state(), "trajectories": trajectories, "checkpoints": checkpoints,
+                     "update": update, "global_step": global_step}
+            torch.save(state, resume_path + ".tmp")
+            os.replace(resume_path + ".tmp", resume_path)
+            print(f"update {update:4d}/{num_updates} step {global_step:8,d} SPS {sps:5d} "
                   f"| demo {len(checkpoints):3d}: return {demo['return']:8.1f} distance {demo['distance']:7.2f} "
                   f"episodes {len(demo['episode_lengths'])}", flush=True)
 

@@ -19,7 +19,9 @@ from dataclasses import dataclass
 from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
+from gymnasium.envs.mujoco import MujocoEnv
 import matplotlib
+import mujoco
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -46,7 +48,7 @@ class Args:
     num_demos: Optional[int] = None
     """use the worst N demos instead of a stage"""
     demos: Optional[str] = None
-    """demo file from gen_demos_ppo.py (default: demos/<env>.npz)"""
+    """demo file from gen_demos_ppo.py; None: the shipped demos/<env>.npz"""
     ranking: Literal["gt", "time", "noisy"] = "gt"
     """rank demos by true return, by checkpoint (time-ordered, paper §5.3), or by true return with noise"""
     noise_swaps: int = 0
@@ -74,9 +76,9 @@ class Args:
     reward_only: bool = False
     """stop after reward learning and its evaluation"""
     reward_model: Optional[str] = None
-    """reuse a saved reward ensemble (reward_model.pt) and skip reward learning"""
+    """reuse a saved reward ensemble (a run's reward_model.pt) and skip reward learning"""
     ctrl_cost: Optional[float] = None
-    """control penalty weight c in r = mean_k r_k/std_k - c*sum(a^2) (default: the env's Gym ctrl_cost_weight)"""
+    """control penalty weight c in r = mean_k r_k/std_k - c*sum(a^2); None: the env's Gym ctrl_cost_weight"""
 
     # PPO on the learned reward (SPEC §2: Baselines / CleanRL ppo_continuous_action defaults)
     total_timesteps: int = 1_000_000
@@ -109,7 +111,7 @@ class Args:
     eval_episodes: int = 5
     """stochastic rollouts of the final policy (paper: 5 per run)"""
     run_name: Optional[str] = None
-    """folder under runs/ (default: trex__<env>__s<stage>__<ranking>__<seed>)"""
+    """folder under runs/; None: <env>__trex__s<stage>__<ranking>__<seed>__<unix time>"""
     save_every: int = 10
     """PPO updates between resume checkpoints"""
     resume: bool = False
@@ -129,9 +131,17 @@ def save_atomic(path, save_fn):
     os.replace(tmp, path)
 
 
+
+def silence_settotalmass_warning():
+    """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
+    warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
+    mujoco.set_mju_user_warning(lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr))
+
 def make_env(env_id, render_mode=None):
+    # no ClipAction wrapper: the scripts clip actions themselves, so that the control penalty and the
+    # demo files see the action the env applied
     def thunk():
-        return gym.wrappers.ClipAction(gym.make(env_id, render_mode=render_mode))
+        return gym.make(env_id, render_mode=render_mode)
 
     return thunk
 
@@ -463,7 +473,7 @@ def train_ppo(ensemble, ctrl_cost, obs_dim, act_dim, args, run_dir, writer):
     agent = Agent(obs_dim, act_dim)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
     obs_rms, return_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())
-    first_update, global_step, elapsed_before = 1, 0, 0.0
+    first_update, global_step = 1, 0
     ckpt_path = os.path.join(run_dir, "ppo_checkpoint.pt")
     if args.resume and os.path.exists(ckpt_path):
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
@@ -471,7 +481,7 @@ def train_ppo(ensemble, ctrl_cost, obs_dim, act_dim, args, run_dir, writer):
         optimizer.load_state_dict(ckpt["optimizer"])
         obs_rms.load_state_dict(ckpt["obs_rms"])
         return_rms.load_state_dict(ckpt["return_rms"])
-        first_update, global_step, elapsed_before = ckpt["update"] + 1, ckpt["global_step"], ckpt["elapsed"]
+        first_update, global_step = ckpt["update"] + 1, ckpt["global_step"]
         torch.set_rng_state(ckpt["torch_rng"])
         np.random.set_state(ckpt["numpy_rng"])
         print(f"resumed PPO at update {first_update} (step {global_step:,})")
@@ -589,8 +599,7 @@ def train_ppo(ensemble, ctrl_cost, obs_dim, act_dim, args, run_dir, writer):
         if update % args.save_every == 0 or update == num_updates:
             state = {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "obs_rms": obs_rms.state_dict(),
                      "return_rms": return_rms.state_dict(), "update": update, "global_step": global_step,
-                     "elapsed": elapsed_before + time.time() - start_time, "torch_rng": torch.get_rng_state(),
-                     "numpy_rng": np.random.get_state()}
+                     "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
             save_atomic(ckpt_path, lambda p: torch.save(state, p))
     envs.close()
     return agent, obs_rms, global_step
@@ -634,6 +643,7 @@ def evaluate_policy(agent, obs_rms, env_id, episodes, seed, video_path=None):
 
 def main(argv=None):
     args = tyro.cli(Args, args=argv)
+    silence_settotalmass_warning()
     try:
         run(args)
     except UserError as e:
@@ -646,14 +656,12 @@ def run(args):
     if args.env not in gym.registry:
         raise UserError(f"unknown env '{args.env}'; use a Gymnasium MuJoCo id such as HalfCheetah-v5, Hopper-v5, Ant-v5")
     probe = gym.make(args.env)
+    if not isinstance(probe.unwrapped, MujocoEnv):
+        raise UserError(f"'{args.env}' is not a MuJoCo env; trex_mujoco.py runs HalfCheetah-v5, Hopper-v5, Ant-v5 and other MuJoCo ids")
     obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
     ctrl_cost = args.ctrl_cost if args.ctrl_cost is not None else float(getattr(probe.unwrapped, "_ctrl_cost_weight", 0.0))
     probe.close()
 
-    demo_path = args.demos or os.path.join(os.path.dirname(os.path.abspath(__file__)), "demos", f"{args.env}.npz")
-    demos = load_demos(demo_path, args.env)
-    if demos[0].obs.shape[1] != obs_dim:
-        raise UserError(f"demo file '{demo_path}' has {demos[0].obs.shape[1]}-d observations, {args.env} has {obs_dim}")
     if args.num_demos is not None:
         num_train = args.num_demos
     elif args.env in STAGES and 1 <= args.stage <= len(STAGES[args.env]):
@@ -661,6 +669,10 @@ def run(args):
     else:
         raise UserError(f"{args.env} has no stage {args.stage} (stages: {STAGES.get(args.env, 'none')}); "
                         f"choose another --stage or give --num-demos N")
+    demo_path = args.demos or os.path.join(os.path.dirname(os.path.abspath(__file__)), "demos", f"{args.env}.npz")
+    demos = load_demos(demo_path, args.env)
+    if demos[0].obs.shape[1] != obs_dim:
+        raise UserError(f"demo file '{demo_path}' has {demos[0].obs.shape[1]}-d observations, {args.env} has {obs_dim}")
     if not 2 <= num_train <= len(demos):
         raise UserError(f"need {num_train} demos, but '{demo_path}' holds {len(demos)}; pass a smaller --num-demos "
                         f"or stage, or make more with gen_demos_ppo.py --num-checkpoints")
@@ -682,6 +694,7 @@ def run(args):
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
+    torch.set_flush_denormal(True)  # the L2-decayed reward nets produce subnormals that slow CPU matmuls ~3x
 
     train_demos = demos[:num_train]
     true_returns = np.array([d.true_return for d in train_demos])
@@ -708,8 +721,9 @@ def run(args):
         if reward_source != reward_path:
             save_reward_model(reward_path, ensemble, args.env, obs_dim)
     reward_metrics = evaluate_reward(ensemble, demos, num_train, val_accuracies, run_dir, writer, args.env, args.ranking)
+    heldout_rho = reward_metrics["spearman_heldout"]
     print(f"reward: val accuracy {reward_metrics['val_accuracy']:.3f} | Spearman all {reward_metrics['spearman_all']:.3f}, "
-          f"held out {reward_metrics['spearman_heldout']} | Pearson all {reward_metrics['pearson_all']:.3f}")
+          f"held out {'n/a' if heldout_rho is None else f'{heldout_rho:.3f}'} | Pearson all {reward_metrics['pearson_all']:.3f}")
 
     policy_metrics, total_steps = None, 0
     if not args.reward_only:

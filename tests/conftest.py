@@ -1,0 +1,24 @@
+import os
+import subprocess
+import sys
+
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_script(script, *args, cwd):
+    """Run one of the repository's scripts as a user would; returns the CompletedProcess."""
+    return subprocess.run([sys.executable, os.path.join(REPO, script), *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=300)
+
+
+@pytest.fixture(scope="session")
+def tiny_demo_file(tmp_path_factory):
+    """A small HalfCheetah demo file made by gen_demos_ppo.py itself (12 checkpoints, short PPO)."""
+    workdir = tmp_path_factory.mktemp("gen")
+    path = workdir / "tiny.npz"
+    result = run_script("gen_demos_ppo.py", "--env", "HalfCheetah-v5", "--checkpoint-every", "1", "--num-checkpoints",
+                        "12", "--num-steps", "256", "--num-minibatches", "4", "--out", str(path), cwd=workdir)
+    assert result.returncode == 0, result.stderr
+    return path
