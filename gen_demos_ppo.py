@@ -88,11 +88,11 @@ class Args:
     """gradient clipping"""
 
 
-
 def silence_settotalmass_warning():
     """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
     warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
     mujoco.set_mju_user_warning(lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr))
+
 
 def make_env(env_id):
     # no ClipAction wrapper: actions are clipped explicitly, so the demo file stores the applied action

@@ -1,7 +1,7 @@
 """T-REX on MuJoCo (Brown, Goo, Nagarajan, Niekum, ICML 2019, §4 and §5.1).
 
 Ranked suboptimal demos -> random snippet pairs -> an ensemble of reward nets trained with the
-Bradley-Terry loss (eq. 1) -> PPO on the learned reward -> the policy's forward distance.
+Bradley-Terry loss (eq. 3) -> PPO on the learned reward -> the policy's forward distance.
 
     python trex_mujoco.py --env HalfCheetah-v5 --stage 1
 
@@ -131,11 +131,11 @@ def save_atomic(path, save_fn):
     os.replace(tmp, path)
 
 
-
 def silence_settotalmass_warning():
     """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
     warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
     mujoco.set_mju_user_warning(lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr))
+
 
 def make_env(env_id, render_mode=None):
     # no ClipAction wrapper: the scripts clip actions themselves, so that the control penalty and the
@@ -250,7 +250,7 @@ class RewardEnsemble(nn.Module):
 
 
 def trex_loss(returns_a, returns_b, label):
-    """Paper eq. 1 (Bradley-Terry): cross-entropy with the snippets' predicted returns as logits."""
+    """Paper eq. 3 (Bradley-Terry): cross-entropy with the snippets' predicted returns as logits."""
     return F.cross_entropy(torch.stack([returns_a, returns_b], 1), label)
 
 
@@ -657,7 +657,8 @@ def run(args):
         raise UserError(f"unknown env '{args.env}'; use a Gymnasium MuJoCo id such as HalfCheetah-v5, Hopper-v5, Ant-v5")
     probe = gym.make(args.env)
     if not isinstance(probe.unwrapped, MujocoEnv):
-        raise UserError(f"'{args.env}' is not a MuJoCo env; trex_mujoco.py runs HalfCheetah-v5, Hopper-v5, Ant-v5 and other MuJoCo ids")
+        raise UserError(f"'{args.env}' is not a MuJoCo env; trex_mujoco.py runs HalfCheetah-v5, Hopper-v5, Ant-v5 "
+                        f"and other MuJoCo ids")
     obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
     ctrl_cost = args.ctrl_cost if args.ctrl_cost is not None else float(getattr(probe.unwrapped, "_ctrl_cost_weight", 0.0))
     probe.close()

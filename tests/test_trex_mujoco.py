@@ -14,12 +14,12 @@ SHIPPED = {env: os.path.join(REPO, "demos", f"{env}.npz") for env in tm.STAGES}
 
 
 def tiny_run(total_timesteps=2048):
-    return ["--reward-steps", "200", "--reward-batch-size", "16", "--num-pairs", "300", "--num-val-pairs", "100", "--ensemble-size", "2",
-            "--total-timesteps", str(total_timesteps), "--num-steps", "1024", "--num-minibatches", "8",
+    return ["--reward-steps", "200", "--reward-batch-size", "16", "--num-pairs", "300", "--num-val-pairs", "100",
+            "--ensemble-size", "2", "--total-timesteps", str(total_timesteps), "--num-steps", "1024", "--num-minibatches", "8",
             "--eval-episodes", "2", "--save-every", "1"]
 
 
-# ---- loss (paper eq. 1) ----
+# ---- loss (paper eq. 3) ----
 def test_loss_equals_hand_computed_values():
     returns_a = torch.tensor([1.0, 0.0, 5.0])
     returns_b = torch.tensor([2.0, 3.0, 5.0])
