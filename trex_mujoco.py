@@ -641,8 +641,8 @@ def evaluate_policy(agent, obs_rms, env_id, episodes, seed, video_path=None):
             "returns": [float(r) for r in returns], "distances": distances}
 
 
-def main(argv=None):
-    args = tyro.cli(Args, args=argv)
+def main():
+    args = tyro.cli(Args)
     silence_settotalmass_warning()
     try:
         run(args)
