@@ -58,8 +58,6 @@ class Args:
     """demo file to write; None: demos/<env>.npz"""
     run_name: Optional[str] = None
     """TensorBoard and checkpoint folder under runs/; None: gen_demos__<env>__<seed>"""
-    torch_deterministic: bool = True
-    """torch.backends.cudnn.deterministic"""
     resume: bool = False
     """continue runs/<run_name> from its last checkpoint (the episode then in progress starts afresh)"""
 
@@ -252,7 +250,6 @@ def main():
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.set_num_threads(1)
 
     envs = gym.vector.SyncVectorEnv(

@@ -167,7 +167,8 @@ def load_demos(path, env_id):
             if missing:
                 raise UserError(f"'{path}' is not a demo file (missing {', '.join(missing)}); "
                                 f"make one with: python gen_demos_ppo.py --env {env_id}")
-            data = {k: f[k] for k in DEMO_KEYS}
+            data = {k: f[k] for k in ("obs", "traj_ptr", "episode_ptr", "traj_checkpoint", "traj_return",
+                                      "traj_distance", "meta")}
         meta = json.loads(str(data["meta"]))
     except UserError:
         raise

@@ -227,6 +227,7 @@ def test_tiny_end_to_end_run_writes_results_and_reloadable_artefacts(tmp_path, t
                 "policy", "total_timesteps", "wall_time_s", "command"):
         assert key in results
     assert results["algo"] == "trex" and results["num_demos"] == 8 and results["total_timesteps"] == 2048
+    assert results["ctrl_cost"] == 0.1  # HalfCheetah's own Gym weight
     assert set(results["reward"]) >= {"val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout"}
     assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "mean_distance", "std_distance"}
     assert (run_dir / "extrapolation.png").stat().st_size > 1000
