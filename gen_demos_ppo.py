@@ -39,6 +39,10 @@ SCHEDULES = {
     "Hopper-v5": (5, 40),
     "Ant-v5": (20, 50),
 }
+# Env options that differ from Gymnasium's defaults. Ant-v5 leaves out the 78 contact-force values of
+# its 105-d observation (27-d, the Ant-v4 default): PPO learns faster on it and the demo file fits the
+# size budget. The option is recorded in the demo file, and trex_mujoco.py makes the same env.
+ENV_KWARGS = {"Ant-v5": {"include_cfrc_ext_in_observation": False}}
 FORMAT_VERSION = 1
 
 
@@ -95,7 +99,7 @@ def silence_settotalmass_warning():
 def make_env(env_id):
     # no ClipAction wrapper: actions are clipped explicitly, so the demo file stores the applied action
     def thunk():
-        return gym.make(env_id)
+        return gym.make(env_id, **ENV_KWARGS.get(env_id, {}))
 
     return thunk
 
@@ -383,6 +387,7 @@ def main():
     meta = {
         "format_version": FORMAT_VERSION,
         "env_id": args.env,
+        "env_kwargs": ENV_KWARGS.get(args.env, {}),
         "seed": args.seed,
         "checkpoint_every": checkpoint_every,
         "num_checkpoints": num_checkpoints,

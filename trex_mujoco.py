@@ -34,6 +34,9 @@ import tyro  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
 # Paper §5.1: each stage is the worst N trajectories by true return.
+# Env options that differ from Gymnasium's defaults, the same as gen_demos_ppo.py's: Ant-v5 without the
+# 78 contact-force values (27-d observation). A demo file records the options it was made with.
+ENV_KWARGS = {"Ant-v5": {"include_cfrc_ext_in_observation": False}}
 STAGES = {"HalfCheetah-v5": (9, 12, 24), "Hopper-v5": (9, 12, 18), "Ant-v5": (12, 40)}
 DEMO_KEYS = ("obs", "actions", "rewards", "x_position", "traj_ptr", "episode_ptr", "traj_checkpoint",
              "traj_return", "traj_distance", "meta")
@@ -141,7 +144,7 @@ def make_env(env_id, render_mode=None):
     # no ClipAction wrapper: the scripts clip actions themselves, so that the control penalty and the
     # demo files see the action the env applied
     def thunk():
-        return gym.make(env_id, render_mode=render_mode)
+        return gym.make(env_id, render_mode=render_mode, **ENV_KWARGS.get(env_id, {}))
 
     return thunk
 
@@ -178,6 +181,9 @@ def load_demos(path, env_id):
     if meta.get("env_id") != env_id:
         raise UserError(f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
                         f"{meta.get('env_id')} or a demo file for {env_id}")
+    if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
+        raise UserError(f"demo file '{path}' was made with env options {meta.get('env_kwargs', {})}, this script "
+                        f"uses {ENV_KWARGS.get(env_id, {})}; regenerate it with: python gen_demos_ppo.py --env {env_id}")
     traj_ptr, episode_ptr = data["traj_ptr"], data["episode_ptr"]
     demos = []
     for i in range(len(traj_ptr) - 1):
@@ -656,7 +662,7 @@ def run(args):
     command = "python " + " ".join(sys.argv)
     if args.env not in gym.registry:
         raise UserError(f"unknown env '{args.env}'; use a Gymnasium MuJoCo id such as HalfCheetah-v5, Hopper-v5, Ant-v5")
-    probe = gym.make(args.env)
+    probe = make_env(args.env)()
     if not isinstance(probe.unwrapped, MujocoEnv):
         raise UserError(f"'{args.env}' is not a MuJoCo env; trex_mujoco.py runs HalfCheetah-v5, Hopper-v5, Ant-v5 "
                         f"and other MuJoCo ids")

@@ -107,6 +107,13 @@ def test_running_mean_std_matches_numpy():
     np.testing.assert_allclose(rms.normalize(data), np.clip((data - rms.mean) / np.sqrt(rms.var + 1e-8), -10, 10))
 
 
+def test_both_scripts_make_the_same_envs():
+    import gen_demos_ppo
+
+    assert tm.ENV_KWARGS == gen_demos_ppo.ENV_KWARGS
+    assert tm.make_env("Ant-v5")().observation_space.shape == (27,)  # Ant-v5 without contact forces
+
+
 def test_ctrl_cost_defaults_to_each_envs_gym_weight():
     import gymnasium as gym
 
@@ -177,6 +184,8 @@ def test_shipped_demo_files_are_small_and_self_describing():
         with np.load(path, allow_pickle=False) as f:
             meta = json.loads(str(f["meta"]))
             assert meta["env_id"] == env and meta["command"].startswith("python gen_demos_ppo.py")
+            assert meta.get("env_kwargs", {}) == tm.ENV_KWARGS.get(env, {})
+            assert f["obs"].shape[1] == tm.make_env(env)().observation_space.shape[0]
             assert np.abs(f["actions"]).max() <= 1.0  # the applied (clipped) action
             ep_ptr, traj_ptr = f["episode_ptr"], f["traj_ptr"]
             assert set(traj_ptr) <= set(ep_ptr)  # trajectories are whole episodes
@@ -190,15 +199,20 @@ def test_shipped_demo_files_are_small_and_self_describing():
 
 
 # ---- bad input: one line, non-zero exit, nothing written ----
-@pytest.mark.parametrize("case", ["missing", "other_env", "too_many", "corrupt", "unknown_env", "not_demo"])
+@pytest.mark.parametrize("case", ["missing", "other_env", "other_env_options", "too_many", "corrupt", "unknown_env",
+                                  "not_demo"])
 def test_bad_input_gives_one_clear_line(case, tmp_path):
     corrupt = tmp_path / "corrupt.npz"
     corrupt.write_bytes(b"PK\x03\x04 this is not a zip archive")
     not_demo = tmp_path / "other.npz"
     np.savez(not_demo, x=np.zeros(3))
+    with_contact_forces = tmp_path / "ant105.npz"
+    np.savez(with_contact_forces, **{k: np.zeros(1) for k in tm.DEMO_KEYS if k != "meta"},
+             meta=np.asarray(json.dumps({"env_id": "Ant-v5", "env_kwargs": {}})))
     args, expected = {
         "missing": (["--demos", str(tmp_path / "nope.npz")], "python gen_demos_ppo.py --env HalfCheetah-v5"),
         "other_env": (["--env", "Hopper-v5", "--demos", SHIPPED["HalfCheetah-v5"]], "made for HalfCheetah-v5"),
+        "other_env_options": (["--env", "Ant-v5", "--demos", str(with_contact_forces)], "made with env options {}"),
         "too_many": (["--num-demos", "500"], "need 500 demos"),
         "corrupt": (["--demos", str(corrupt)], "corrupt"),
         "unknown_env": (["--env", "Walker3d-v9"], "unknown env"),
