@@ -22,3 +22,15 @@ def tiny_demo_file(tmp_path_factory):
                         "12", "--num-steps", "256", "--num-minibatches", "4", "--out", str(path), cwd=workdir)
     assert result.returncode == 0, result.stderr
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_atari_demos(tmp_path_factory):
+    """A small Breakout demo file (replay form) made by gen_demos_ppo.py: 3 demos, 2 extrapolation games."""
+    workdir = tmp_path_factory.mktemp("gen_atari")
+    path = workdir / "breakout.npz"
+    result = run_script("gen_demos_ppo.py", "--env", "BreakoutNoFrameskip-v4", "--demo-updates", "1", "2", "3",
+                        "--extrapolation-updates", "4", "--extrapolation-episodes", "2", "--num-envs", "2",
+                        "--num-steps", "32", "--out", str(path), cwd=workdir)
+    assert result.returncode == 0, result.stderr
+    return path

@@ -1,0 +1,219 @@
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import trex_atari as ta
+from conftest import REPO, run_script
+
+REFERENCE = os.path.join(os.path.dirname(REPO), "shared", "reference", "icml2019_trex")
+AUTHORS_PARAMS = os.path.join(REFERENCE, "breakout_progress_masking.params")
+HUMAN_LABELS = os.path.join(REFERENCE, "breakout_human_rankings.csv")
+SHIPPED = os.path.join(REPO, "demos", "BreakoutNoFrameskip-v4.npz")
+ENV = "BreakoutNoFrameskip-v4"
+
+
+def _args(**kw):
+    return ta.Args(**kw)
+
+
+# ---- preprocessing (SPEC §3) ----
+def test_masking_table_is_specs():
+    assert ta.MASKS == {"Breakout": (10, 0), "Pong": (10, 0), "SpaceInvaders": (10, 0), "MontezumaRevenge": (10, 0),
+                        "BeamRider": (16, 11), "Enduro": (0, 14), "Hero": (0, 30), "Qbert": (12, 0),
+                        "Seaquest": (12, 16), "MsPacman": (0, 15), "VideoPinball": (15, 0)}
+
+
+def test_preprocess_scales_and_zeroes_the_masked_rows_of_all_frames():
+    stacks = np.random.default_rng(0).integers(1, 256, (3, 4, 84, 84), dtype=np.uint8)
+    x = ta.preprocess(stacks, ta.MASKS["Seaquest"], "cpu").numpy()
+    assert np.all(x[:, :, :12] == 0) and np.all(x[:, :, 84 - 16:] == 0)
+    np.testing.assert_allclose(x[:, :, 12:68], stacks[:, :, 12:68] / 255.0, rtol=1e-6)
+
+
+def test_area_resize_averages_boxes():
+    w = ta.area_resize_matrix(210, 84)
+    np.testing.assert_allclose(w.sum(1), 1.0, rtol=1e-6)  # a constant image stays constant
+    image = np.random.default_rng(1).random((168, 160)).astype(np.float32)
+    halves = ta.area_resize_matrix(168, 84) @ image @ ta.area_resize_matrix(160, 80).T
+    np.testing.assert_allclose(halves, image.reshape(84, 2, 80, 2).mean((1, 3)), rtol=1e-5)
+
+
+def test_stack_indices_pad_with_the_first_frame():
+    assert ta.stack_indices([0, 2, 7]).tolist() == [[0, 0, 0, 0], [0, 0, 1, 2], [4, 5, 6, 7]]
+
+
+# ---- pair sampler (paper App. E; SPEC §3) ----
+def _fake_demos(scores, lengths):
+    return [ta.Demo(f"{50 * (i + 1):05d}", float(s), np.zeros((n, 84, 84), np.uint8), False)
+            for i, (s, n) in enumerate(zip(scores, lengths))]
+
+
+def test_sampler_invariants_progress_prior_lengths_labels():
+    demos = _fake_demos([0, 2, 2, 5, 9], [300, 120, 400, 260, 500])
+    pairs = ta.ranked_pairs_by_score(demos)
+    assert (1, 2) not in pairs and (2, 1) not in pairs  # equal scores give no pair
+    lengths = np.array([len(d.frames) for d in demos])
+    a, b, labels = ta.sample_pairs(lengths, pairs, 2000, _args(), False, np.random.default_rng(0))
+    assert 0.4 < labels.mean() < 0.6
+    for sa, sb, label in zip(a, b, labels):
+        worse, better = (sa, sb) if label == 1 else (sb, sa)
+        assert demos[worse[0]].true_return < demos[better[0]].true_return
+        assert worse[1] <= better[1]  # progress prior: the better snippet starts no earlier
+        assert worse[2] == better[2] and 25 <= worse[2] <= 50 and worse[3] == better[3] == 2
+        for demo, start, count, stride in (sa, sb):
+            assert start + stride * (count - 1) < lengths[demo]
+
+
+def test_enduro_sampler_uses_whole_downsampled_trajectories():
+    demos = _fake_demos([1, 3, 8], [900, 1000, 1200])
+    lengths = np.array([len(d.frames) for d in demos])
+    a, b, labels = ta.sample_pairs(lengths, ta.ranked_pairs_by_score(demos), 500, _args(), True,
+                                   np.random.default_rng(0))
+    assert set(a[:, 3]) == {3, 4, 5, 6} and np.all(a[:, 3] == b[:, 3])  # one shared stride
+    assert set(a[:, 1]) == set(range(6))  # crops 0..5, each side on its own
+    for demo, start, count, stride in np.concatenate([a, b]):
+        assert count == len(range(start, lengths[demo], stride))
+
+
+def test_loss_is_bradley_terry_cross_entropy():
+    ra, rb = torch.tensor([1.0, -2.0]), torch.tensor([3.0, -1.0])
+    expected = -(np.log(np.exp(3) / (np.exp(1) + np.exp(3))) + np.log(np.exp(-2) / (np.exp(-2) + np.exp(-1)))) / 2
+    assert ta.trex_loss(ra, rb, torch.tensor([1, 0])).item() == pytest.approx(expected, rel=1e-6)
+
+
+# ---- human preferences (SPEC §4, §6) ----
+@pytest.mark.skipif(not os.path.exists(HUMAN_LABELS), reason="reference label file absent")
+def test_reference_preferences_parse_with_their_labels():
+    demos = _fake_demos(range(12), [200] * 12)
+    pairs = ta.read_preferences(HUMAN_LABELS, demos)
+    with open(HUMAN_LABELS) as f:
+        rows = list(csv.DictReader(f))
+    assert len(pairs) == len(rows) == 59
+    names = [d.name for d in demos]
+    prefers_b = [names[better] == row["B"] for (worse, better), row in zip(pairs, rows)]
+    assert np.mean(prefers_b) == pytest.approx(0.881, abs=5e-4)
+    assert all((row["label"] == "1") == p for row, p in zip(rows, prefers_b))
+
+
+@pytest.mark.parametrize("content, expected", [
+    ("A,B,label\n00050,00100,2\n", "line 2: expected A,B,label with label 0 or 1"),
+    ("A,B,label\n00050\n", "line 2"),
+    ("A,B,label\n00050,00999,1\n", "demo '00999' is not in the demo file"),
+    ("X,Y,Z\n", "line 1: expected a header"),
+])
+def test_bad_preferences_are_one_clear_error(tmp_path, content, expected):
+    path = tmp_path / "labels.csv"
+    path.write_text(content)
+    with pytest.raises(ta.UserError, match=expected):
+        ta.read_preferences(str(path), _fake_demos([0, 1], [100, 100]))
+
+
+# ---- the authors' published reward (SPEC §4) ----
+@pytest.mark.skipif(not os.path.exists(AUTHORS_PARAMS), reason="reference reward file absent")
+def test_authors_reward_loads_strictly(tmp_path):
+    net = ta.load_reward_model(AUTHORS_PARAMS, ENV, "cpu")
+    assert sum(p.numel() for p in net.parameters()) == 64_513
+    state = torch.load(AUTHORS_PARAMS, map_location="cpu", weights_only=True)
+    state["extra.weight"] = torch.zeros(1)
+    torch.save(state, tmp_path / "bad.params")
+    with pytest.raises(ta.UserError, match="conv1..conv4, fc1, fc2"):
+        ta.load_reward_model(str(tmp_path / "bad.params"), ENV, "cpu")
+
+
+@pytest.mark.skipif(not (os.path.exists(AUTHORS_PARAMS) and os.path.exists(SHIPPED)),
+                    reason="reference reward or shipped Breakout demos absent")
+def test_authors_reward_rises_with_the_score_of_shipped_demos():
+    net = ta.load_reward_model(AUTHORS_PARAMS, ENV, "cpu")
+    demos = ta.load_demos(SHIPPED, ENV)
+    pred = [ta.per_state_rewards(net, d.frames, ta.MASKS["Breakout"], "cpu").sum() for d in demos]
+    assert ta.spearman([d.true_return for d in demos], pred) >= 0.6
+
+
+# ---- demo files: replay, cache, frames form, divergence ----
+def test_replay_reproduces_the_recorded_scores_and_caches(tiny_atari_demos, tmp_path):
+    path = tmp_path / "demos.npz"
+    path.write_bytes(open(tiny_atari_demos, "rb").read())
+    demos = ta.load_demos(str(path), ENV)
+    assert (tmp_path / "demos.frames.npz").exists()
+    with np.load(path) as f:
+        assert sorted(d.name for d in demos) == sorted(f["episode_name"].tolist())
+        lengths = dict(zip(f["episode_name"].tolist(), f["episode_length"].tolist()))
+    assert all(len(d.frames) == lengths[d.name] + 1 and d.frames.dtype == np.uint8 for d in demos)
+    again = ta.load_demos(str(path), ENV)  # from the cache
+    assert all(np.array_equal(x.frames, y.frames) for x, y in zip(demos, again))
+    demo_scores = [d.true_return for d in demos if not d.extrapolation]
+    assert demo_scores == sorted(demo_scores) and [d.extrapolation for d in demos] == [False] * 3 + [True] * 2
+
+
+def test_replay_that_diverges_is_one_clear_error(tiny_atari_demos, tmp_path):
+    with np.load(tiny_atari_demos) as f:
+        data = {k: f[k] for k in f.files}
+    data["episode_return"] = data["episode_return"] + 1
+    np.savez(tmp_path / "wrong.npz", **data)
+    with pytest.raises(ta.UserError, match="replay of episode .* gave score .* the file says"):
+        ta.load_demos(str(tmp_path / "wrong.npz"), ENV)
+
+
+def test_frames_form_loads_like_the_replay(tiny_atari_demos, tmp_path):
+    demos = ta.load_demos(str(tiny_atari_demos), ENV)
+    np.savez(tmp_path / "own.npz", frames=np.concatenate([d.frames for d in demos]),
+             episode_ptr=np.cumsum([0] + [len(d.frames) for d in demos]),
+             episode_return=[d.true_return for d in demos], episode_name=[d.name for d in demos],
+             episode_extrapolation=[d.extrapolation for d in demos], meta=json.dumps({"env_id": ENV}))
+    own = ta.load_demos(str(tmp_path / "own.npz"), ENV)
+    assert [d.name for d in own] == [d.name for d in demos]
+    assert all(np.array_equal(x.frames, y.frames) for x, y in zip(own, demos))
+
+
+def test_gen_demos_atari_file_layout(tiny_atari_demos):
+    with np.load(tiny_atari_demos, allow_pickle=False) as f:
+        meta = json.loads(str(f["meta"]))
+        assert meta["env_id"] == ENV and meta["form"] == "replay" and "ale_py" in meta["versions"]
+        assert f["episode_name"].tolist() == ["00001", "00002", "00003", "00004", "00004_1"]
+        assert f["episode_extrapolation"].tolist() == [False, False, False, True, True]
+        assert f["actions"].dtype == np.uint8 and f["episode_ptr"][-1] == len(f["actions"])
+        assert np.array_equal(np.diff(f["episode_ptr"]), f["episode_length"])
+
+
+# ---- the script as a user runs it ----
+@pytest.mark.parametrize("args, expected", [
+    (["--env", "Hopper-v5"], "is not an Atari env"),
+    (["--env", "Pacman3000-v9"], "unknown env"),
+    (["--env", "AsterixNoFrameskip-v4", "--demos", "nope.npz"], "demo file 'nope.npz' not found"),
+])
+def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
+    result = run_script("trex_atari.py", *args, "--run-name", "bad", cwd=tmp_path)
+    assert result.returncode != 0
+    lines = [line for line in result.stderr.splitlines() if line.strip() and not line.startswith(("A.L.E", "[Powered"))]
+    assert lines[-1].startswith("error: ") and expected in lines[-1], result.stderr
+    if "Asterix" in args[1]:
+        assert lines[0].startswith("warning: no score mask for Asterix")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
+    result = run_script("trex_atari.py", "--demos", str(tiny_atari_demos), "--num-pairs", "40", "--num-val-pairs", "20",
+                        "--reward-steps", "40", "--total-timesteps", "256", "--num-envs", "2", "--num-steps", "128",
+                        "--eval-episodes", "1", "--run-name", "tiny", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    run_dir = tmp_path / "runs" / "tiny"
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["algo"] == "trex" and results["env"] == ENV and results["num_demos"] == 3
+    assert set(results["reward"]) >= {"val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout"}
+    assert results["policy"]["episodes"] == 1 and "best_episode" in results["policy"]
+    assert results["total_timesteps"] == 256 and results["demos"]["best_return"] == max(
+        t["true_return"] for t in results["reward"]["trajectories"] if t["demo"])
+    for name in ("extrapolation.png", "attention.png", "reward_model.pt", "policy.pt", "ppo_checkpoint.pt"):
+        assert (run_dir / name).stat().st_size > 0
+    assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
+    reused = run_script("trex_atari.py", "--demos", str(tiny_atari_demos), "--reward-model",
+                        str(run_dir / "reward_model.pt"), "--reward-only", "--num-val-pairs", "20",
+                        "--no-attention-maps", "--run-name", "reuse", cwd=tmp_path)
+    assert reused.returncode == 0, reused.stderr
+    again = json.loads((tmp_path / "runs" / "reuse" / "results.json").read_text())
+    assert again["policy"] is None
+    assert again["reward"]["trajectories"] == results["reward"]["trajectories"]  # the same net, reloaded
