@@ -34,6 +34,10 @@ import time
 from dataclasses import dataclass
 from typing import Annotated, Optional
 
+# The frame resize is two small matmuls per step; OpenBLAS threads waking for each made env steps
+# 20x slower on a busy 2-core machine. Set before numpy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import ale_py
 import gymnasium as gym
 import mujoco
@@ -53,7 +57,7 @@ gym.register_envs(ale_py)
 SCHEDULES = {
     "HalfCheetah-v5": (5, 50),
     "Hopper-v5": (5, 40),
-    "Ant-v5": (20, 50),
+    "Ant-v5": (10, 48),
 }
 # Env options that differ from Gymnasium's defaults. Ant-v5 leaves out the 78 contact-force values of
 # its 105-d observation (27-d, the Ant-v4 default): PPO learns faster on it and the demo file fits the

@@ -17,6 +17,10 @@ import time
 from dataclasses import dataclass
 from typing import Annotated, Literal, Optional
 
+# The frame resize is two small matmuls per step; OpenBLAS threads waking for each made env steps
+# 20x slower on a busy 2-core machine. Set before numpy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import ale_py
 import gymnasium as gym
 import matplotlib
@@ -723,7 +727,7 @@ def train_ppo(reward_net, mask, args, device, run_dir, writer):
             game_length += 1
             for i in np.flatnonzero(final.get("_game_return", [])):
                 writer.add_scalar("charts/episodic_return", final["game_return"][i], global_step)
-                writer.add_scalar("charts/learned_return", learned_game_return[i], global_step)
+                writer.add_scalar("charts/learned_episodic_return", learned_game_return[i], global_step)
                 writer.add_scalar("charts/episodic_length", game_length[i], global_step)
                 recent_true.append(final["game_return"][i])
                 recent_learned.append(learned_game_return[i])

@@ -165,8 +165,6 @@ PAPER_BEST_DISTANCE = {"HalfCheetah-v5": (12.52, 44.98, 89.87), "Hopper-v5": (3.
 
 @pytest.mark.parametrize("env", sorted(tm.STAGES))
 def test_shipped_demos_match_paper_stage_qualities(env):
-    if env == "Ant-v5" and not os.path.exists(SHIPPED[env]):
-        pytest.skip("Ant-v5 demos are not shipped yet: the SPEC-PPO demonstrator misses Table 5's stage qualities (issue #2)")
     demos = tm.load_demos(SHIPPED[env], env)
     for n, paper in zip(tm.STAGES[env], PAPER_BEST_DISTANCE[env]):
         best = max(d.distance for d in demos[:n])
@@ -178,7 +176,7 @@ def test_shipped_demos_match_paper_stage_qualities(env):
 
 def test_shipped_demo_files_are_small_and_self_describing():
     shipped = {env: path for env, path in SHIPPED.items() if os.path.exists(path)}
-    assert {"HalfCheetah-v5", "Hopper-v5"} <= set(shipped)
+    assert set(shipped) == set(tm.STAGES)
     assert sum(os.path.getsize(p) for p in shipped.values()) <= 15_000_000
     for env, path in shipped.items():
         with np.load(path, allow_pickle=False) as f:
