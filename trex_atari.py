@@ -15,7 +15,7 @@ import random
 import sys
 import time
 from dataclasses import dataclass
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Optional
 
 # The frame resize is two small matmuls per step; OpenBLAS threads waking for each made env steps
 # 20x slower on a busy 2-core machine. Set before numpy loads.
