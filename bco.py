@@ -1,0 +1,570 @@
+"""Behavioral Cloning from Observation (Torabi et al. 2018), the T-REX paper's first baseline (§5, App. C),
+on MuJoCo and Atari (chosen from the env id), fed the same demo files as trex_mujoco.py / trex_atari.py.
+
+    python bco.py --env HalfCheetah-v5 --stage 1
+    python bco.py --env BreakoutNoFrameskip-v4
+
+1. a uniform-random policy plays --pre-steps steps; its transitions (s, a, s') train an inverse dynamics
+   model a ~ P(a | s, s') (MuJoCo: MLP regression; Atari: DQN CNN on both 4x84x84 stacks, 8x84x84);
+2. the model labels the demo state pairs with actions (the demo actions are never used to learn);
+3. a policy is behaviour-cloned on the labelled demo states (MuJoCo: the best demo of the stage, as the
+   paper; Atari: all 12 demos). BCO(alpha): --iterations rounds of alpha * pre-steps policy steps added
+   to the inverse model's data, relabel, re-clone; alpha = 0 is the paper's.
+"""
+import hashlib
+import json
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass
+from typing import Annotated, Optional
+
+# The frame resize is two small matmuls per step; OpenBLAS threads waking for each made env steps
+# 20x slower on a busy 2-core machine. Set before numpy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import ale_py  # noqa: E402
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+import tyro  # noqa: E402
+from gymnasium.wrappers import FrameStackObservation  # noqa: E402
+from torch.utils.tensorboard import SummaryWriter  # noqa: E402
+
+gym.register_envs(ale_py)
+
+STAGES = {"HalfCheetah-v5": (9, 12, 24), "Hopper-v5": (9, 12, 18), "Ant-v5": (12, 40)}
+# the same env options as gen_demos_ppo.py and trex_mujoco.py (Ant-v5 without contact forces, 27-d)
+ENV_KWARGS = {"Ant-v5": {"include_cfrc_ext_in_observation": False}}
+
+
+@dataclass
+class Args:
+    env: Annotated[str, tyro.conf.arg(aliases=["--env-id"])] = "HalfCheetah-v5"
+    """MuJoCo id (HalfCheetah-v5, ...) or Atari id (BreakoutNoFrameskip-v4, ...)"""
+    stage: int = 1
+    """MuJoCo: paper stage; BCO clones the best of its worst-N demos (paper §5.1)"""
+    demos: Optional[str] = None
+    """demo file from gen_demos_ppo.py; None: the shipped demos/<env>.npz"""
+    seed: int = 1
+    """seed of the random interaction, the networks and evaluation"""
+    pre_steps: int = 20_000
+    """steps of the uniform-random policy before the demonstrations (App. C)"""
+    lr: float = 1e-4
+    """Adam learning rate of both networks (App. C)"""
+    l2: float = 1e-4
+    """L2 regularisation (Adam weight decay) of both networks (App. C)"""
+    idm_steps: int = 10_000
+    """Adam steps of the inverse dynamics model per round"""
+    bc_steps: int = 10_000
+    """Adam steps of behaviour cloning per round"""
+    batch_size: int = 64
+    """transitions per Adam step"""
+    alpha: float = 0.0
+    """BCO(alpha): each post-demonstration round adds alpha * pre_steps policy steps"""
+    iterations: int = 0
+    """post-demonstration rounds (0: the paper's BCO(0))"""
+    eval_episodes: Optional[int] = None
+    """stochastic evaluation episodes; None: 5 (MuJoCo) / 30 full games (Atari), as the T-REX scripts"""
+    run_name: Optional[str] = None
+    """folder under runs/; None: <env>__bco__<seed>__<unix time>"""
+    cuda: bool = True
+    """Atari: use the GPU when there is one"""
+
+
+class UserError(Exception):
+    """Bad input: reported as one line, non-zero exit."""
+
+
+def save_atomic(path, save_fn):
+    tmp = path + ".tmp"
+    save_fn(tmp)
+    os.replace(tmp, path)
+
+
+def silence_settotalmass_warning():
+    mujoco.set_mju_user_warning(lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr))
+
+
+# ---- Env makers (the T-REX scripts' stacks) ----
+def make_mujoco_env(env_id):
+    return gym.make(env_id, **ENV_KWARGS.get(env_id, {}))
+
+
+class NoopReset(gym.Wrapper):
+    """Up to 30 no-ops after reset, drawn from the env's seeded RNG (so a reset seed fixes them)."""
+
+    def __init__(self, env, noop_max=30):
+        super().__init__(env)
+        self.noop_max = noop_max
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        for _ in range(self.unwrapped.np_random.integers(1, self.noop_max + 1)):
+            obs, _, terminated, truncated, info = self.env.step(0)
+            if terminated or truncated:
+                obs, info = self.env.reset()
+        return obs, info
+
+
+class MaxAndSkip(gym.Wrapper):
+    """Repeat the action 4 frames, sum the rewards, observe the pixel max of the last 2 RGB frames."""
+
+    def __init__(self, env, skip=4):
+        super().__init__(env)
+        self.skip = skip
+        self.frames = np.zeros((2, *env.observation_space.shape), np.uint8)
+
+    def step(self, action):
+        total_reward = 0.0
+        for i in range(self.skip):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            if i >= self.skip - 2:
+                self.frames[i - (self.skip - 2)] = obs
+            total_reward += reward
+            if terminated or truncated:
+                break
+        return self.frames.max(0), total_reward, terminated, truncated, info
+
+
+class FireReset(gym.Wrapper):
+    """Press FIRE (then action 2) after reset, for games that wait for it."""
+
+    def reset(self, **kwargs):
+        self.env.reset(**kwargs)
+        for action in (1, 2):
+            obs, _, terminated, truncated, info = self.env.step(action)
+            if terminated or truncated:
+                obs, info = self.env.reset()
+        return obs, info
+
+
+def area_resize_matrix(n_in, n_out):
+    """(n_out, n_in) weights of an area-average resize (OpenCV's INTER_AREA when shrinking)."""
+    scale = n_in / n_out
+    weights = np.zeros((n_out, n_in), np.float32)
+    for i in range(n_out):
+        lo, hi = i * scale, (i + 1) * scale
+        for j in range(int(lo), min(int(np.ceil(hi)), n_in)):
+            weights[i, j] = (min(hi, j + 1) - max(lo, j)) / scale
+    return weights
+
+
+class WarpFrame(gym.ObservationWrapper):
+    """RGB -> gray (ITU-R 601 luma, rounded to uint8) -> 84x84 by area averaging, the full screen."""
+
+    def __init__(self, env, size=84):
+        super().__init__(env)
+        h, w, _ = env.observation_space.shape
+        self.rows, self.cols = area_resize_matrix(h, size), area_resize_matrix(w, size).T
+        self.observation_space = gym.spaces.Box(0, 255, (size, size), np.uint8)
+
+    def observation(self, obs):
+        rgb = obs.astype(np.float32)
+        gray = np.round(0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2])
+        return np.round(self.rows @ gray @ self.cols).astype(np.uint8)
+
+
+def make_atari_env(env_id):
+    """SPEC §3 stack without episodic life: NoopReset(30) -> MaxAndSkip(4) -> FireReset -> 84x84 -> stack 4."""
+    env = MaxAndSkip(NoopReset(gym.make(env_id)))
+    if "FIRE" in env.unwrapped.get_action_meanings():
+        env = FireReset(env)
+    return FrameStackObservation(WarpFrame(env), 4)
+
+
+# ---- Demonstrations: state pairs (s_t, s_{t+1}) within episodes; actions only for a marked report ----
+@dataclass
+class Transitions:
+    """Observations and where each transition's s_t and s_{t+1} are; never across an episode end."""
+    obs: np.ndarray  # MuJoCo (N, obs_dim) float32; Atari (N, 84, 84) uint8 frames
+    now: np.ndarray  # (M,) index of s_t (MuJoCo: a row of obs; Atari: the newest frame of the stack)
+    nxt: np.ndarray  # (M,) index of s_{t+1}
+    first: np.ndarray  # Atari: (M,) index of the episode's first frame, for the stack padding
+    actions: Optional[np.ndarray] = None  # the action taken at s_t, where known
+
+
+def stacks(frames, index, first):
+    """4-stacks ending at frames[index], oldest first, the episode's first frame repeated before it."""
+    return frames[np.maximum(index[:, None] + np.arange(-3, 1), first[:, None])]
+
+
+def read_demo_file(path, env_id):
+    make = f"make one with: python gen_demos_ppo.py --env {env_id}"
+    if not os.path.exists(path):
+        raise UserError(f"demo file '{path}' not found; {make}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+        meta = json.loads(str(data["meta"]))
+    except Exception as e:
+        raise UserError(f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a demo "
+                        f"file; {make}") from None
+    if meta.get("env_id") != env_id:
+        raise UserError(f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
+                        f"{meta.get('env_id')} or a demo file for {env_id}")
+    return data, meta
+
+
+def load_mujoco_demo(path, env_id, stage):
+    """The best trajectory of the stage's worst-N set (paper §5.1: BCO gets the best demo only)."""
+    data, meta = read_demo_file(path, env_id)
+    missing = [k for k in ("obs", "actions", "traj_ptr", "episode_ptr", "traj_return", "traj_distance") if k not in data]
+    if missing:
+        raise UserError(f"'{path}' is not a MuJoCo demo file (missing {', '.join(missing)})")
+    if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
+        raise UserError(f"demo file '{path}' was made with env options {meta.get('env_kwargs', {})}, this script "
+                        f"uses {ENV_KWARGS.get(env_id, {})}; regenerate it with: python gen_demos_ppo.py --env {env_id}")
+    if env_id not in STAGES or not 1 <= stage <= len(STAGES[env_id]):
+        raise UserError(f"{env_id} has no stage {stage} (stages: {STAGES.get(env_id, 'none')})")
+    num = STAGES[env_id][stage - 1]
+    order = np.argsort(data["traj_return"], kind="stable")
+    if num > len(order):
+        raise UserError(f"stage {stage} needs {num} demos, but '{path}' holds {len(order)}")
+    best = order[num - 1]
+    start, end = data["traj_ptr"][best], data["traj_ptr"][best + 1]
+    ep = data["episode_ptr"]
+    bounds = np.concatenate([[start], ep[(ep > start) & (ep < end)], [end]]) - start
+    obs = data["obs"][start:end]
+    now = np.concatenate([np.arange(a, b - 1) for a, b in zip(bounds[:-1], bounds[1:])])
+    demo = Transitions(obs, now, now + 1, now, data["actions"][start:end][now])
+    info = {"return": float(data["traj_return"][best]), "distance": float(data["traj_distance"][best]), "num_demos": num}
+    return demo, info
+
+
+def load_atari_demos(path, env_id):
+    """All demos (not the extrapolation set) of a trex_atari.py demo file, replay or frames form."""
+    data, meta = read_demo_file(path, env_id)
+    if "frames" in data:
+        frames, ptr = data["frames"], data["episode_ptr"]
+    elif "actions" in data and "episode_seed" in data:
+        frames, ptr = cached_replay(data, meta, env_id, path)
+    else:
+        raise UserError(f"'{path}' is not an Atari demo file; make one with: python gen_demos_ppo.py --env {env_id}")
+    keep = ~data.get("episode_extrapolation", np.zeros(len(ptr) - 1, bool))
+    now = np.concatenate([np.arange(ptr[i], ptr[i + 1] - 1) for i in np.flatnonzero(keep)])
+    first = np.concatenate([np.full(ptr[i + 1] - 1 - ptr[i], ptr[i]) for i in np.flatnonzero(keep)])
+    actions = None
+    if "frames" not in data:  # the replay form knows the actions: kept only to report the model's accuracy
+        aptr = data["episode_ptr"]
+        actions = np.concatenate([data["actions"][aptr[i]:aptr[i + 1]] for i in np.flatnonzero(keep)]).astype(np.int64)
+    scores = data["episode_return"][keep]
+    return Transitions(frames, now, now + 1, first, actions), {"return": float(scores.max()), "mean_return": float(scores.mean()),
+                                                                "num_demos": int(keep.sum())}
+
+
+def cached_replay(data, meta, env_id, path):
+    """Frames of a replay-form file (see trex_atari.py): from <file>.frames.npz when that cache was made
+    from the same file, else by replaying every episode and checking its score."""
+    with open(path, "rb") as f:
+        digest = hashlib.sha1(f.read()).hexdigest()
+    cache = os.path.splitext(path)[0] + ".frames.npz"
+    if os.path.exists(cache):
+        with np.load(cache, allow_pickle=False) as f:
+            if str(f["source_sha1"]) == digest:
+                return f["frames"], f["frame_ptr"]
+    ptr, chunks, frame_ptr = data["episode_ptr"], [], [0]
+    print(f"replaying {len(ptr) - 1} episodes of {path} ...", flush=True)
+    for i in range(len(ptr) - 1):
+        env = make_atari_env(env_id)
+        obs, _ = env.reset(seed=int(data["episode_seed"][i]))
+        frames, score = [obs[-1]], 0.0
+        for action in data["actions"][ptr[i]:ptr[i + 1]]:
+            obs, reward, terminated, truncated, _ = env.step(int(action))
+            frames.append(obs[-1])
+            score += reward
+            if terminated or truncated:
+                break
+        env.close()
+        if score != data["episode_return"][i] or len(frames) != ptr[i + 1] - ptr[i] + 1:
+            raise UserError(f"replay of episode {data['episode_name'][i]} in '{path}' gave score {score:g}, the file "
+                            f"says {data['episode_return'][i]:g} (made with ale-py {meta.get('versions', {}).get('ale_py', '?')}, "
+                            f"this is ale-py {ale_py.__version__}); regenerate it with gen_demos_ppo.py")
+        chunks.append(np.asarray(frames))
+        frame_ptr.append(frame_ptr[-1] + len(frames))
+    frames, frame_ptr = np.concatenate(chunks), np.asarray(frame_ptr, np.int64)
+
+    def write(p):
+        with open(p, "wb") as f:
+            np.savez_compressed(f, frames=frames, frame_ptr=frame_ptr, source_sha1=np.asarray(digest))
+
+    try:
+        save_atomic(cache, write)
+    except OSError as e:
+        print(f"note: could not cache the replayed frames at {cache} ({e})")
+    return frames, frame_ptr
+
+
+# ---- Interaction: transitions of a policy, never paired across a reset (App. C) ----
+def collect(env, policy, steps, seed, atari):
+    """steps transitions of policy(obs) -> action; returns Transitions with the actions taken."""
+    obs, _ = env.reset(seed=seed)
+    store = [obs[-1] if atari else obs]
+    now, first, actions = [], [], []
+    episode_start = 0
+    for _ in range(steps):
+        action = policy(obs)
+        obs, _, terminated, truncated, _ = env.step(action)
+        now.append(len(store) - 1)
+        first.append(episode_start)
+        actions.append(action)
+        store.append(obs[-1] if atari else obs)
+        if terminated or truncated:
+            obs, _ = env.reset()
+            episode_start = len(store)
+            store.append(obs[-1] if atari else obs)
+    now = np.asarray(now)
+    return Transitions(np.asarray(store), now, now + 1, np.asarray(first), np.asarray(actions))
+
+
+def merge(a, b):
+    offset = len(a.obs)
+    return Transitions(np.concatenate([a.obs, b.obs]), np.concatenate([a.now, b.now + offset]),
+                       np.concatenate([a.nxt, b.nxt + offset]), np.concatenate([a.first, b.first + offset]),
+                       np.concatenate([a.actions, b.actions]))
+
+
+# ---- Networks: inverse dynamics model and policy ----
+class MLP(nn.Module):
+    def __init__(self, n_in, n_out):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(n_in, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, n_out))
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class DQNNet(nn.Module):
+    """The DQN (Nature) CNN of App. C, on stacked uint8 frames; outputs action logits."""
+
+    def __init__(self, in_channels, num_actions):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(in_channels, 32, 8, stride=4), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
+            nn.Flatten(), nn.Linear(64 * 7 * 7, 512), nn.ReLU(), nn.Linear(512, num_actions),
+        )
+
+    def forward(self, x):
+        return self.net(x.float() / 255.0)
+
+
+class Domain:
+    """What differs between MuJoCo and Atari: inputs, losses, action choice."""
+
+    def __init__(self, atari, obs_mean=None, obs_std=None, device="cpu"):
+        self.atari, self.device = atari, device
+        self.obs_mean, self.obs_std = obs_mean, obs_std
+
+    def state(self, t, positions):
+        """Network input of the states at obs positions (with their episodes' first positions, Atari)."""
+        index, first = positions
+        if self.atari:
+            return torch.as_tensor(stacks(t.obs, index, first), device=self.device)
+        return torch.as_tensor((t.obs[index] - self.obs_mean) / self.obs_std, dtype=torch.float32)
+
+    def states(self, t, rows):
+        """s_t of the transitions at rows: the policy's input."""
+        return self.state(t, (t.now[rows], t.first[rows]))
+
+    def idm_input(self, t, rows):
+        """(s_t, s_{t+1}) of the transitions at rows, concatenated (Atari: 8x84x84, App. C)."""
+        return torch.cat([self.states(t, rows), self.state(t, (t.nxt[rows], t.first[rows]))], 1)
+
+    def idm_loss(self, output, target):
+        if self.atari:
+            return F.cross_entropy(output, torch.as_tensor(target, dtype=torch.long, device=self.device))
+        return F.mse_loss(output, torch.as_tensor(target, dtype=torch.float32))
+
+    def bc_loss(self, output, target):
+        """Atari: cross-entropy of the action logits; MuJoCo: Gaussian NLL (the policy outputs mean and
+        log-std, so that evaluation samples actions as the T-REX scripts' policies do)."""
+        if self.atari:
+            return self.idm_loss(output, target)
+        mean, log_std = output.chunk(2, -1)
+        log_std = log_std.clamp(-5, 2)
+        return (((torch.as_tensor(target) - mean) / log_std.exp()) ** 2 / 2 + log_std).sum(-1).mean()
+
+    def labels(self, output):
+        return output.argmax(1).cpu().numpy() if self.atari else output.clamp(-1, 1).detach().numpy()
+
+
+def train(net, inputs, targets, loss_fn, steps, args, rng, writer, tag):
+    """Adam (lr, L2 as weight decay) on random minibatches of the rows; returns the last mean loss."""
+    optimizer = torch.optim.Adam(net.parameters(), lr=args.lr, weight_decay=args.l2)
+    n, running = len(targets), []
+    for step in range(1, steps + 1):
+        rows = rng.integers(0, n, args.batch_size)
+        loss = loss_fn(net(inputs(rows)), targets[rows])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        running.append(loss.item())
+        if step % 1000 == 0 or step == steps:
+            writer.add_scalar(f"losses/{tag}", np.mean(running), step)
+            print(f"{tag} step {step:6d}/{steps} loss {np.mean(running):.4f}", flush=True)
+            last, running = np.mean(running), []
+    return float(last)
+
+
+def predict(net, inputs, n, domain, chunk=256):
+    with torch.no_grad():
+        return np.concatenate([domain.labels(net(inputs(np.arange(s, min(s + chunk, n))))) for s in range(0, n, chunk)])
+
+
+def idm_quality(predicted, true, atari):
+    """Atari: accuracy; MuJoCo: mean squared error per action dimension."""
+    return float(np.mean(predicted == true)) if atari else float(np.mean((predicted - true) ** 2))
+
+
+# ---- Evaluation (as the T-REX scripts: MuJoCo 5 rollouts, distance and return; Atari 30 full games) ----
+def evaluate(policy_net, env_id, atari, domain, episodes, seed):
+    env = make_atari_env(env_id) if atari else make_mujoco_env(env_id)
+    generator = torch.Generator().manual_seed(seed)
+    returns, distances = [], []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        done, score = False, 0.0
+        while not done:
+            with torch.no_grad():
+                if atari:
+                    logits = policy_net(torch.as_tensor(obs[None], device=domain.device)).cpu()
+                    action = int(torch.multinomial(logits.softmax(-1), 1, generator=generator))
+                else:
+                    out = policy_net(torch.as_tensor((obs[None] - domain.obs_mean) / domain.obs_std, dtype=torch.float32))
+                    mean, log_std = out.chunk(2, -1)
+                    action = (mean + log_std.clamp(-5, 2).exp() * torch.randn(mean.shape, generator=generator)).numpy()[0]
+                    action = np.clip(action, env.action_space.low, env.action_space.high)
+            obs, reward, terminated, truncated, info = env.step(action)
+            score += reward
+            done = terminated or truncated
+        returns.append(score)
+        if not atari:
+            distances.append(float(info["x_position"]))
+    env.close()
+    result = {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
+              "returns": [float(r) for r in returns]}
+    if atari:
+        result["best_episode"] = float(np.max(returns))
+    else:
+        result.update(mean_distance=float(np.mean(distances)), std_distance=float(np.std(distances)), distances=distances)
+    return result
+
+
+def main():
+    args = tyro.cli(Args)
+    silence_settotalmass_warning()
+    try:
+        run(args)
+    except UserError as e:
+        sys.exit(f"error: {e}")
+
+
+def run(args):
+    t0 = time.time()
+    command = "python " + " ".join(sys.argv)
+    if args.env not in gym.registry:
+        raise UserError(f"unknown env '{args.env}'; use a MuJoCo id such as HalfCheetah-v5 or an Atari id such as "
+                        f"BreakoutNoFrameskip-v4")
+    atari = "ale_py" in str(gym.spec(args.env).entry_point)
+    demo_path = args.demos or os.path.join(os.path.dirname(os.path.abspath(__file__)), "demos", f"{args.env}.npz")
+    demo, demo_info = load_atari_demos(demo_path, args.env) if atari else load_mujoco_demo(demo_path, args.env, args.stage)
+    episodes = args.eval_episodes or (30 if atari else 5)
+    run_name = args.run_name or f"{args.env}__bco__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    device = torch.device("cuda" if atari and torch.cuda.is_available() and args.cuda else "cpu")
+    if not atari:
+        torch.set_num_threads(1)
+    writer = SummaryWriter(run_dir)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    env = make_atari_env(args.env) if atari else make_mujoco_env(args.env)
+    env.action_space.seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    print(f"{args.env}: BCO on {len(demo.now)} demo transitions ({demo_info['num_demos']} demos"
+          f"{'' if atari else ', the best of stage ' + str(args.stage)}); {args.pre_steps:,} random steps")
+
+    # 1. pre-demonstration interaction: a uniform-random policy; 10 % held out to measure the model
+    random_data = collect(env, lambda obs: env.action_space.sample(), args.pre_steps, args.seed, atari)
+    if atari:
+        domain = Domain(True, device=device)
+        num_actions = env.action_space.n
+        idm, policy_net = DQNNet(8, num_actions).to(device), DQNNet(4, num_actions).to(device)
+    else:
+        obs_mean, obs_std = random_data.obs.mean(0), random_data.obs.std(0) + 1e-6
+        domain = Domain(False, obs_mean, obs_std)
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+        idm, policy_net = MLP(2 * obs_dim, act_dim), MLP(obs_dim, 2 * act_dim)
+
+    held = rng.permutation(len(random_data.now))
+    held_out, idm_rows = held[: len(held) // 10], held[len(held) // 10:]
+    data = random_data
+    history = []
+    for round_ in range(args.iterations + 1):
+        # 2. inverse dynamics model on the interaction transitions
+        idm_loss = train(idm, lambda rows: domain.idm_input(data, idm_rows[rows]), data.actions[idm_rows],
+                         domain.idm_loss, args.idm_steps, args, rng, writer, f"idm_round{round_}")
+        held_quality = idm_quality(predict(idm, lambda rows: domain.idm_input(random_data, held_out[rows]),
+                                           len(held_out), domain), random_data.actions[held_out], atari)
+        # 3. label the demo state pairs, then behaviour-clone on them
+        inferred = predict(idm, lambda rows: domain.idm_input(demo, rows), len(demo.now), domain)
+        demo_quality = idm_quality(inferred, demo.actions, atari) if demo.actions is not None else None  # report only
+        bc_loss = train(policy_net, lambda rows: domain.states(demo, rows), inferred, domain.bc_loss, args.bc_steps,
+                        args, rng, writer, f"bc_round{round_}")
+        name = "accuracy" if atari else "mse"
+        print(f"round {round_}: inverse model held-out random {name} {held_quality:.3f}"
+              + ("" if demo_quality is None else f", on demo transitions {demo_quality:.3f} (demo actions used for this report only)"))
+        writer.add_scalar(f"idm/heldout_random_{name}", held_quality, round_)
+        if demo_quality is not None:
+            writer.add_scalar(f"idm/demo_{name}", demo_quality, round_)
+        history.append({"round": round_, "idm_loss": idm_loss, "bc_loss": bc_loss, f"idm_heldout_{name}": held_quality,
+                        f"idm_demo_{name}": demo_quality})
+        if round_ < args.iterations:  # BCO(alpha): more interaction with the cloned policy
+            def cloned(obs):
+                with torch.no_grad():
+                    if atari:
+                        return int(policy_net(torch.as_tensor(obs[None], device=device)).argmax())
+                    mean = policy_net(torch.as_tensor((obs[None] - domain.obs_mean) / domain.obs_std, dtype=torch.float32)).chunk(2, -1)[0]
+                    return np.clip(mean.numpy()[0], env.action_space.low, env.action_space.high)
+
+            extra = collect(env, cloned, int(args.alpha * args.pre_steps), args.seed + round_ + 1, atari)
+            offset = len(data.now)
+            data = merge(data, extra)
+            idm_rows = np.concatenate([idm_rows, offset + np.arange(len(extra.now))])
+    env.close()
+
+    policy_metrics = evaluate(policy_net, args.env, atari, domain, episodes, args.seed * 1000 + 17)
+    save_atomic(os.path.join(run_dir, "policy.pt"), lambda p: torch.save(
+        {"env": args.env, "policy": policy_net.state_dict(), "idm": idm.state_dict(),
+         "obs_mean": None if atari else domain.obs_mean, "obs_std": None if atari else domain.obs_std}, p))
+    if atari:
+        print(f"policy: score {policy_metrics['mean_return']:.1f} +- {policy_metrics['std_return']:.1f} over {episodes} "
+              f"games, best {policy_metrics['best_episode']:g} (best demo {demo_info['return']:g})")
+    else:
+        print(f"policy: distance {policy_metrics['mean_distance']:.2f} +- {policy_metrics['std_distance']:.2f}, return "
+              f"{policy_metrics['mean_return']:.1f} (cloned demo: distance {demo_info['distance']:.2f})")
+    writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], 0)
+    demos_summary = {"best_return": demo_info["return"]}
+    demos_summary.update({"mean_return": demo_info["mean_return"]} if atari else {"best_distance": demo_info["distance"]})
+    results = {
+        "env": args.env, "algo": "bco", "seed": args.seed, "stage": None if atari else args.stage,
+        "num_demos": demo_info["num_demos"], "demo_transitions": int(len(demo.now)), "demos": demos_summary,
+        "alpha": args.alpha, "iterations": args.iterations, "inverse_model": history, "policy": policy_metrics,
+        "total_timesteps": int(args.pre_steps + args.iterations * int(args.alpha * args.pre_steps)),
+        "wall_time_s": time.time() - t0, "command": command, "args": vars(args),
+    }
+    save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))
+    writer.close()
+    print(f"results: {os.path.join(run_dir, 'results.json')}")
+
+
+if __name__ == "__main__":
+    main()
