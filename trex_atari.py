@@ -664,7 +664,7 @@ class Agent(nn.Module):
 
 
 def make_vector_env(env_id, num_envs):
-    # envs in subprocesses pay only with spare cores: on 2 cores AsyncVectorEnv ran 14x slower than Sync
+    # envs in subprocesses pay only with spare cores: on a busy 2-core machine AsyncVectorEnv ran 14x slower
     vector_env = gym.vector.AsyncVectorEnv if (os.cpu_count() or 1) > 4 else gym.vector.SyncVectorEnv
     return vector_env([make_env(env_id, training=True) for _ in range(num_envs)],
                       autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
