@@ -92,6 +92,11 @@ class Args:
     """Atari: later updates played for the held-out extrapolation set; None: 17 more at the demo spacing"""
     extrapolation_episodes: int = 3
     """Atari: episodes per extrapolation checkpoint"""
+    rollout_from: Optional[str] = None
+    """Atari: no training; play --rollout-episodes games of this saved checkpoint (runs/<run>/checkpoints/
+    update_XXXXX.pt) into a demo file, e.g. GAIL's demos (paper §5.2: 10 games of the best demo's checkpoint)"""
+    rollout_episodes: int = 10
+    """games for --rollout-from"""
     out: Optional[str] = None
     """demo file to write; None: demos/<env>.npz"""
     run_name: Optional[str] = None
@@ -743,12 +748,40 @@ def train_atari(args, run_name, writer, resume_path):
     envs.close()
 
 
+def rollout_saved_checkpoint(args):
+    """Play --rollout-episodes stochastic games of one saved Atari checkpoint into a replay-form file."""
+    if not is_atari(args.env):
+        sys.exit("error: --rollout-from is for Atari checkpoints; MuJoCo demo files already hold every checkpoint")
+    if not os.path.exists(args.rollout_from):
+        sys.exit(f"error: checkpoint '{args.rollout_from}' not found; gen_demos_ppo.py saves them under runs/<run>/checkpoints/")
+    ckpt = torch.load(args.rollout_from, map_location="cpu", weights_only=False)
+    if ckpt.get("env") != args.env:
+        sys.exit(f"error: checkpoint '{args.rollout_from}' is for {ckpt.get('env')}, not {args.env}")
+    agent = AtariAgent(gym.make(args.env).action_space.n)
+    agent.load_state_dict(ckpt["agent"])
+    update, episodes = ckpt["update"], []
+    for k in range(args.rollout_episodes):  # seeds apart from the checkpoint's demo games
+        episode = rollout_atari_episode(agent, args.env, args.seed * 100_000_000 + update * 100 + 10 + k, torch.device("cpu"))
+        episodes.append({**episode, "checkpoint": update, "name": f"{update:05d}_g{k}", "extrapolation": False})
+        print(f"game {k}: return {episode['return']:.0f}, {len(episode['actions'])} steps", flush=True)
+    meta = {"format_version": FORMAT_VERSION, "form": "replay", "env_id": args.env, "seed": args.seed,
+            "rollout_from": args.rollout_from, "command": "python " + " ".join(sys.argv),
+            "versions": {"numpy": np.__version__, "torch": torch.__version__, "gymnasium": gym.__version__,
+                         "ale_py": ale_py.__version__}}
+    out_path = args.out or os.path.join("demos", f"{args.env}_gail.npz")
+    save_atari_demo_file(out_path, episodes, meta)
+    print(f"wrote {out_path}: {len(episodes)} games of update {update}, returns "
+          f"{min(e['return'] for e in episodes):.0f} .. {max(e['return'] for e in episodes):.0f}")
+
+
 def main():
     args = tyro.cli(Args)
     silence_settotalmass_warning()
     if args.env not in gym.registry:
         sys.exit(f"error: unknown env '{args.env}'; use a Gymnasium MuJoCo id such as HalfCheetah-v5, Hopper-v5, "
                  f"Ant-v5, or an Atari id such as BreakoutNoFrameskip-v4")
+    if args.rollout_from:
+        return rollout_saved_checkpoint(args)
     domain = "atari" if is_atari(args.env) else "mujoco"
     for name, value in PPO_DEFAULTS[domain].items():
         if getattr(args, name) is None:

@@ -1,0 +1,103 @@
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import gail
+from conftest import REPO, run_script
+
+HALFCHEETAH = os.path.join(REPO, "demos", "HalfCheetah-v5.npz")
+
+
+def test_gail_reward_is_minus_log_one_minus_d_and_stays_finite():
+    logits = torch.tensor([-200.0, -3.0, 0.0, 2.5, 40.0])
+
+    class Fixed(torch.nn.Module):
+        def forward(self, obs, actions):
+            return logits
+
+    reward = gail.gail_reward(Fixed(), None, None)
+    np.testing.assert_allclose(reward[1:4].numpy(), -np.log(1 - 1 / (1 + np.exp(-logits[1:4].numpy()))), rtol=1e-5)
+    assert torch.isfinite(reward).all() and reward[0] >= 0 and reward[-1] == pytest.approx(40.0)
+
+
+@pytest.mark.parametrize("reg", ["entropy", "gp"])
+def test_discriminator_separates_demos_from_a_random_policy(reg):
+    obs, actions, _ = gail.load_mujoco_demos(HALFCHEETAH, "HalfCheetah-v5", 1)
+    env = gail.make_mujoco_env("HalfCheetah-v5")()
+    env.action_space.seed(0)
+    random_obs, random_act = [], []
+    o, _ = env.reset(seed=0)
+    for _ in range(3000):
+        a = env.action_space.sample()
+        random_obs.append(o)
+        random_act.append(a)
+        o, _, terminated, truncated, _ = env.step(a)
+        if terminated or truncated:
+            o, _ = env.reset()
+    random_obs, random_act = np.asarray(random_obs, np.float32), np.asarray(random_act, np.float32)
+    torch.manual_seed(0)
+    disc = gail.Discriminator(False, obs.shape[1], actions.shape[1], obs.mean(0), obs.std(0) + 1e-6)
+    optimizer = torch.optim.Adam(disc.parameters(), lr=3e-4)
+    args = gail.Args(disc_reg=reg, disc_reg_coef=1e-3 if reg == "entropy" else 10.0)
+    rng = np.random.default_rng(0)
+    train_e, test_e = np.split(rng.permutation(len(obs)), [len(obs) // 2])
+    train_p, test_p = np.split(rng.permutation(len(random_obs)), [len(random_obs) // 2])
+    for _ in range(600):
+        e, p = rng.choice(train_e, 128), rng.choice(train_p, 128)
+        gail.disc_step(disc, optimizer, (torch.as_tensor(obs[e]), torch.as_tensor(actions[e])),
+                       (torch.as_tensor(random_obs[p]), torch.as_tensor(random_act[p])), args)
+    with torch.no_grad():
+        acc_e = (disc(torch.as_tensor(obs[test_e]), torch.as_tensor(actions[test_e])) > 0).float().mean().item()
+        acc_p = (disc(torch.as_tensor(random_obs[test_p]), torch.as_tensor(random_act[test_p])) < 0).float().mean().item()
+    # the worst stage-1 demos come from near-random early checkpoints, so some demo pairs look random;
+    # measured balanced accuracy: entropy 0.92, gp 0.89 (chance 0.5)
+    assert (acc_e + acc_p) / 2 > 0.85 and min(acc_e, acc_p) > 0.75, (acc_e, acc_p)
+
+
+def test_tiny_mujoco_run(tmp_path):
+    result = run_script("gail.py", "--env", "Hopper-v5", "--total-timesteps", "2048", "--num-steps", "512",
+                        "--disc-warmup", "10", "--eval-episodes", "2", "--run-name", "tiny", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    results = json.loads((tmp_path / "runs" / "tiny" / "results.json").read_text())
+    assert results["algo"] == "gail" and results["num_demos"] == 9 and results["total_timesteps"] == 2048
+    assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "mean_distance", "std_distance"}
+    assert (tmp_path / "runs" / "tiny" / "gail_checkpoint.pt").exists()
+
+
+def test_tiny_atari_run_on_games_of_one_checkpoint(tiny_atari_demos, tmp_path):
+    checkpoint = tiny_atari_demos.parent / "runs" / "gen_demos__BreakoutNoFrameskip-v4__1" / "checkpoints" / "update_00003.pt"
+    made = run_script("gen_demos_ppo.py", "--env", "BreakoutNoFrameskip-v4", "--rollout-from", str(checkpoint),
+                      "--rollout-episodes", "2", "--out", str(tmp_path / "gail.npz"), cwd=tmp_path)
+    assert made.returncode == 0, made.stderr
+    with np.load(tmp_path / "gail.npz") as f:
+        assert f["episode_name"].tolist() == ["00003_g0", "00003_g1"] and set(f["episode_checkpoint"]) == {3}
+    result = run_script("gail.py", "--env", "BreakoutNoFrameskip-v4", "--demos", str(tmp_path / "gail.npz"),
+                        "--total-timesteps", "256", "--num-envs", "2", "--num-steps", "128", "--disc-warmup", "3",
+                        "--eval-episodes", "1", "--run-name", "atari", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    results = json.loads((tmp_path / "runs" / "atari" / "results.json").read_text())
+    assert results["algo"] == "gail" and results["num_demos"] == 2 and "best_episode" in results["policy"]
+
+
+@pytest.mark.parametrize("args, expected", [
+    (["--demos", "nope.npz"], "demo file 'nope.npz' not found"),
+    (["--env", "Hopper-v5", "--demos", HALFCHEETAH], "made for HalfCheetah-v5"),
+    (["--env", "Hopper-v5", "--stage", "4"], "has no stage 4"),
+    (["--env", "Walker3d-v9"], "unknown env"),
+])
+def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
+    result = run_script("gail.py", *args, "--run-name", "bad", cwd=tmp_path)
+    assert result.returncode != 0
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_atari_gail_needs_the_demo_actions(tmp_path):
+    np.savez(tmp_path / "frames.npz", frames=np.zeros((10, 84, 84), np.uint8), episode_ptr=[0, 10],
+             episode_return=[1.0], episode_name=["x"], meta=json.dumps({"env_id": "BreakoutNoFrameskip-v4"}))
+    with pytest.raises(gail.UserError, match="GAIL needs the demo actions"):
+        gail.load_atari_demos(str(tmp_path / "frames.npz"), "BreakoutNoFrameskip-v4")
