@@ -218,3 +218,19 @@ def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
     again = json.loads((tmp_path / "runs" / "reuse" / "results.json").read_text())
     assert again["policy"] is None
     assert again["reward"]["trajectories"] == results["reward"]["trajectories"]  # the same net, reloaded
+
+
+def test_resume_continues_ppo_from_its_checkpoint(tiny_atari_demos, tmp_path):
+    common = ["--demos", str(tiny_atari_demos), "--num-pairs", "20", "--num-val-pairs", "10", "--reward-steps", "10",
+              "--num-envs", "2", "--num-steps", "64", "--eval-episodes", "1", "--save-every", "1",
+              "--no-attention-maps", "--run-name", "r"]
+    first = run_script("trex_atari.py", *common, "--total-timesteps", "256", cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    model = (tmp_path / "runs" / "r" / "reward_model.pt").read_bytes()
+    resumed = run_script("trex_atari.py", *common, "--total-timesteps", "384", "--resume", cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resumed PPO at update 3" in resumed.stdout and "loaded reward net from runs/r/reward_model.pt" in resumed.stdout
+    assert json.loads((tmp_path / "runs" / "r" / "results.json").read_text())["total_timesteps"] == 384
+    assert (tmp_path / "runs" / "r" / "reward_model.pt").read_bytes() == model  # reward learning not repeated
+    again = run_script("trex_atari.py", *common, "--total-timesteps", "256", cwd=tmp_path)
+    assert again.returncode != 0 and "already holds a run" in again.stderr
