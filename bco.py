@@ -180,10 +180,10 @@ def make_atari_env(env_id):
 # ---- Demonstrations: state pairs (s_t, s_{t+1}) within episodes; actions only for a marked report ----
 @dataclass
 class Transitions:
-    """Observations and where each transition's s_t and s_{t+1} are; never across an episode end."""
+    """Observations and where each transition's s_t is (s_{t+1} is the next one); never across an
+    episode end."""
     obs: np.ndarray  # MuJoCo (N, obs_dim) float32; Atari (N, 84, 84) uint8 frames
     now: np.ndarray  # (M,) index of s_t (MuJoCo: a row of obs; Atari: the newest frame of the stack)
-    nxt: np.ndarray  # (M,) index of s_{t+1}
     first: np.ndarray  # Atari: (M,) index of the episode's first frame, for the stack padding
     actions: Optional[np.ndarray] = None  # the action taken at s_t, where known
 
@@ -231,7 +231,7 @@ def load_mujoco_demo(path, env_id, stage):
     bounds = np.concatenate([[start], ep[(ep > start) & (ep < end)], [end]]) - start
     obs = data["obs"][start:end]
     now = np.concatenate([np.arange(a, b - 1) for a, b in zip(bounds[:-1], bounds[1:])])
-    demo = Transitions(obs, now, now + 1, now, data["actions"][start:end][now])
+    demo = Transitions(obs, now, now, data["actions"][start:end][now])
     info = {"return": float(data["traj_return"][best]), "distance": float(data["traj_distance"][best]), "num_demos": num}
     return demo, info
 
@@ -253,7 +253,7 @@ def load_atari_demos(path, env_id):
         aptr = data["episode_ptr"]
         actions = np.concatenate([data["actions"][aptr[i]:aptr[i + 1]] for i in np.flatnonzero(keep)]).astype(np.int64)
     scores = data["episode_return"][keep]
-    return Transitions(frames, now, now + 1, first, actions), {"return": float(scores.max()), "mean_return": float(scores.mean()),
+    return Transitions(frames, now, first, actions), {"return": float(scores.max()), "mean_return": float(scores.mean()),
                                                                 "num_demos": int(keep.sum())}
 
 
@@ -318,13 +318,13 @@ def collect(env, policy, steps, seed, atari):
             episode_start = len(store)
             store.append(obs[-1] if atari else obs)
     now = np.asarray(now)
-    return Transitions(np.asarray(store), now, now + 1, np.asarray(first), np.asarray(actions))
+    return Transitions(np.asarray(store), now, np.asarray(first), np.asarray(actions))
 
 
 def merge(a, b):
     offset = len(a.obs)
     return Transitions(np.concatenate([a.obs, b.obs]), np.concatenate([a.now, b.now + offset]),
-                       np.concatenate([a.nxt, b.nxt + offset]), np.concatenate([a.first, b.first + offset]),
+                       np.concatenate([a.first, b.first + offset]),
                        np.concatenate([a.actions, b.actions]))
 
 
@@ -374,7 +374,7 @@ class Domain:
 
     def idm_input(self, t, rows):
         """(s_t, s_{t+1}) of the transitions at rows, concatenated (Atari: 8x84x84, App. C)."""
-        return torch.cat([self.states(t, rows), self.state(t, (t.nxt[rows], t.first[rows]))], 1)
+        return torch.cat([self.states(t, rows), self.state(t, (t.now[rows] + 1, t.first[rows]))], 1)
 
     def idm_loss(self, output, target):
         if self.atari:

@@ -556,7 +556,7 @@ def train_gail(expert_obs, expert_act, atari, args, device, run_dir, writer):
         obs_shape, act_shape, act_dtype = (obs_dim,), (act_dim,), torch.float32
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
     disc_optimizer = optim.Adam(disc.parameters(), lr=args.disc_lr)
-    obs_rms, return_rms = RunningMeanStd(obs_shape), RunningMeanStd(())  # MuJoCo only (VecNormalize)
+    obs_rms, return_rms = RunningMeanStd(() if atari else obs_shape), RunningMeanStd(())  # MuJoCo only (VecNormalize)
     expert_obs_t = torch.as_tensor(expert_obs, device=device)
     expert_act_t = torch.as_tensor(expert_act, device=device)
     batch_size = args.num_envs * args.num_steps

@@ -664,7 +664,7 @@ def train_atari(args, run_name, writer, resume_path):
     ckpt_dir = os.path.join("runs", run_name, "checkpoints")
     os.makedirs(ckpt_dir, exist_ok=True)
 
-    # envs in subprocesses pay only with spare cores: on a busy 2-core machine AsyncVectorEnv ran 14x slower
+    # envs in subprocesses pay only with spare cores: on a busy 2-core machine AsyncVectorEnv was far slower
     vector_env = gym.vector.AsyncVectorEnv if (os.cpu_count() or 1) > 4 else gym.vector.SyncVectorEnv
     envs = vector_env([make_atari_env(args.env, training=True) for _ in range(args.num_envs)],
                       autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)

@@ -664,7 +664,7 @@ class Agent(nn.Module):
 
 
 def make_vector_env(env_id, num_envs):
-    # envs in subprocesses pay only with spare cores: on a busy 2-core machine AsyncVectorEnv ran 14x slower
+    # envs in subprocesses pay only with spare cores: on a busy 2-core machine AsyncVectorEnv was far slower
     vector_env = gym.vector.AsyncVectorEnv if (os.cpu_count() or 1) > 4 else gym.vector.SyncVectorEnv
     return vector_env([make_env(env_id, training=True) for _ in range(num_envs)],
                       autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
@@ -715,8 +715,9 @@ def train_ppo(reward_net, mask, args, device, run_dir, writer):
             if reward_net is None:
                 reward = np.sign(true_reward)
             else:
-                post_step = obs.copy()  # s_{t+1}: at an episode end the final observation, not the reset one
+                post_step = obs  # s_{t+1}: at an episode end the final observation, not the reset one
                 if done.any():
+                    post_step = obs.copy()
                     post_step[done] = np.stack(infos["final_obs"][done])
                 with torch.no_grad():
                     reward = torch.sigmoid(reward_net(preprocess(post_step, mask, device))).cpu().numpy()
