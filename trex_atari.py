@@ -576,31 +576,40 @@ def attention_map(net, stack, mask, device):
 
 def evaluate_reward(net, demos, val_accuracy, mask, device, run_dir, writer, env_id, train_label, attention):
     """Predicted vs true return of every episode in the demo file: the training demos and the held-out
-    extrapolation set. The plot rescales predictions to the true range, as Fig. 4."""
+    extrapolation set. The plot rescales predictions to the true range, as Fig. 4 (left: summed r_hat,
+    as the paper; right: mean r_hat per state)."""
     rewards = [per_state_rewards(net, d.frames, mask, device) for d in demos]
     true = np.array([d.true_return for d in demos])
     pred = np.array([r.sum() for r in rewards])
+    # Equal-length snippet pairs fix r_hat only up to a constant c, and c * length enters the sum of an
+    # episode: so the mean r_hat per state is reported too, the one ranking free of c.
+    per_state = np.array([r.mean() for r in rewards])
     demo_mask = np.array([not d.extrapolation for d in demos])
     held = ~demo_mask
-    metrics = {
-        "val_accuracy": val_accuracy,
-        "pearson_all": pearson(true, pred), "spearman_all": spearman(true, pred),
-        "pearson_demos": pearson(true[demo_mask], pred[demo_mask]), "spearman_demos": spearman(true[demo_mask], pred[demo_mask]),
-        "pearson_heldout": pearson(true[held], pred[held]) if held.sum() > 1 else None,
-        "spearman_heldout": spearman(true[held], pred[held]) if held.sum() > 1 else None,
-        "trajectories": [{"name": d.name, "true_return": d.true_return, "predicted_return": float(p), "length": len(d.frames),
-                          "demo": not d.extrapolation} for d, p in zip(demos, pred)],
-    }
-    scaled = (pred - pred.min()) / (pred.max() - pred.min() + 1e-12) * (true.max() - true.min()) + true.min()
-    fig, ax = plt.subplots(figsize=(5, 4.5))
-    ax.plot([true.min(), true.max()], [true.min(), true.max()], "k--", lw=1, label="perfect")
-    ax.scatter(true[held], scaled[held], c="tab:blue", s=22, label="extrapolation set (held out)")
-    ax.scatter(true[demo_mask], scaled[demo_mask], c="tab:red", s=22, label=f"demos ({train_label})")
-    ax.set_xlabel("ground-truth return")
-    ax.set_ylabel("predicted return (rescaled)")
-    rho = metrics["spearman_heldout"]
-    ax.set_title(f"{game_of(env_id)}: Spearman {metrics['spearman_all']:.2f}, held out {float('nan') if rho is None else rho:.2f}")
-    ax.legend(loc="upper left", fontsize=8)
+    metrics = {"val_accuracy": val_accuracy}
+    for suffix, values in (("", pred), ("_per_state", per_state)):
+        metrics.update({
+            f"pearson_all{suffix}": pearson(true, values), f"spearman_all{suffix}": spearman(true, values),
+            f"pearson_demos{suffix}": pearson(true[demo_mask], values[demo_mask]),
+            f"spearman_demos{suffix}": spearman(true[demo_mask], values[demo_mask]),
+            f"pearson_heldout{suffix}": pearson(true[held], values[held]) if held.sum() > 1 else None,
+            f"spearman_heldout{suffix}": spearman(true[held], values[held]) if held.sum() > 1 else None})
+    metrics["trajectories"] = [{"name": d.name, "true_return": d.true_return, "predicted_return": float(p),
+                                "mean_predicted_reward": float(m), "length": len(d.frames), "demo": not d.extrapolation}
+                               for d, p, m in zip(demos, pred, per_state)]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
+    for ax, values, suffix, label in ((axes[0], pred, "", "predicted return (rescaled)"),
+                                      (axes[1], per_state, "_per_state", "mean r_hat per state (rescaled)")):
+        scaled = (values - values.min()) / (values.max() - values.min() + 1e-12) * (true.max() - true.min()) + true.min()
+        ax.plot([true.min(), true.max()], [true.min(), true.max()], "k--", lw=1, label="perfect")
+        ax.scatter(true[held], scaled[held], c="tab:blue", s=22, label="extrapolation set (held out)")
+        ax.scatter(true[demo_mask], scaled[demo_mask], c="tab:red", s=22, label=f"demos ({train_label})")
+        ax.set_xlabel("ground-truth return")
+        ax.set_ylabel(label)
+        rho = metrics[f"spearman_heldout{suffix}"]
+        ax.set_title(f"{game_of(env_id)}: Spearman {metrics[f'spearman_all{suffix}']:.2f}, held out "
+                     f"{float('nan') if rho is None else rho:.2f}", fontsize=10)
+        ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     save_atomic(os.path.join(run_dir, "extrapolation.png"), lambda p: fig.savefig(p, dpi=110, format="png"))
     writer.add_figure("reward/extrapolation", fig)
@@ -624,7 +633,8 @@ def evaluate_reward(net, demos, val_accuracy, mask, device, run_dir, writer, env
         save_atomic(os.path.join(run_dir, "attention.png"), lambda p: fig.savefig(p, dpi=100, format="png"))
         writer.add_figure("reward/attention", fig)
         plt.close(fig)
-    for key in ("val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout"):
+    for key in ("val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout",
+                "spearman_all_per_state", "spearman_heldout_per_state"):
         if metrics[key] is not None:
             writer.add_scalar(f"reward/{key}", metrics[key], 0)
     return metrics
@@ -879,8 +889,11 @@ def run(args):
     reward_metrics = evaluate_reward(net, demos, val_accuracy, mask, device, run_dir, writer, args.env, ranking,
                                      args.attention_maps)
     rho = reward_metrics["spearman_heldout"]
-    print(f"reward: val accuracy {val_accuracy:.3f} | Spearman all {reward_metrics['spearman_all']:.3f}, demos "
-          f"{reward_metrics['spearman_demos']:.3f}, held out {'n/a' if rho is None else f'{rho:.3f}'}")
+    rho_state = reward_metrics["spearman_heldout_per_state"]
+    print(f"reward: val accuracy {val_accuracy:.3f} | Spearman of summed r_hat: all {reward_metrics['spearman_all']:.3f}, "
+          f"demos {reward_metrics['spearman_demos']:.3f}, held out {'n/a' if rho is None else f'{rho:.3f}'} | of mean "
+          f"r_hat per state: all {reward_metrics['spearman_all_per_state']:.3f}, demos "
+          f"{reward_metrics['spearman_demos_per_state']:.3f}, held out {'n/a' if rho_state is None else f'{rho_state:.3f}'}")
 
     policy_metrics, total_steps = None, 0
     if not args.reward_only:

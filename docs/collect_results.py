@@ -2,8 +2,10 @@
 
     python docs/collect_results.py runs/HalfCheetah-v5__trex__s1__gt__1 runs/Hopper-v5__trex__s1__gt__1
 
-For each run: results.json and extrapolation.png are copied, and learning_curve.png is drawn from the
-TensorBoard events (true forward distance and learned return of the training episodes).
+For each run: results.json and extrapolation.png (Atari: also attention.png) are copied, and
+learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
+full-game score; beside it the learned return of the training episodes). An Atari run whose PPO is
+still going gets its curve so far and a row marked "in progress".
 """
 import json
 import os
@@ -27,7 +29,58 @@ def smooth(values, window=10):
     return np.convolve(values, np.ones(window) / window, mode="valid") if len(values) >= window else np.asarray(values)
 
 
+def plot_learning_curve(events, true_tag, true_label, best_demo, title, path):
+    true, learned = events.Scalars(true_tag), events.Scalars("charts/learned_episodic_return")
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax2 = ax.twinx()
+    for series, axis, style in ((true, ax, dict(c="tab:blue", label=true_label)),
+                                (learned, ax2, dict(c="tab:gray", alpha=0.6, label="learned return"))):
+        steps, values = [e.step for e in series], smooth([e.value for e in series])
+        axis.plot(steps[len(steps) - len(values):], values, **style)
+    ax.axhline(best_demo, c="tab:red", ls="--", label="best demo")
+    ax.set_xlabel("PPO steps")
+    ax.set_ylabel(true_label)
+    ax2.set_ylabel("learned return")
+    handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="lower right", fontsize=8)
+    ax.set_title(title + " (10-episode moving average)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def collect_atari(run_dir, out):
+    """Atari T-REX: paper Table 1 reports the mean score of the final policy (Breakout 221.3, best demo 32)."""
+    for f in ("results.json", "extrapolation.png", "attention.png"):
+        if os.path.exists(os.path.join(run_dir, f)):
+            shutil.copy(os.path.join(run_dir, f), out)
+    r = json.load(open(os.path.join(run_dir, "results.json")))
+    events = EventAccumulator(run_dir).Reload()
+    rw, p = r["reward"], r["policy"]
+    policy = "not run"
+    if "charts/episodic_return" in events.Tags()["scalars"]:
+        plot_learning_curve(events, "charts/episodic_return", "true game score", r["demos"]["best_return"],
+                            f"{r['env']}, seed {r['seed']}", os.path.join(out, "learning_curve.png"))
+        last = [e.value for e in events.Scalars("charts/episodic_return")[-50:]]
+        policy = f"in progress: {events.Scalars('charts/SPS')[-1].step:,} steps, last 50 training games {np.mean(last):.1f}"
+    if p:
+        policy = f"{p['mean_return']:.1f} ± {p['std_return']:.1f} (best game {p['best_episode']:g})"
+    spearman = [" / ".join("n/a" if rw[f"spearman_{part}{suffix}"] is None else f"{rw[f'spearman_{part}{suffix}']:.3f}"
+                           for part in ("all", "demos", "heldout")) for suffix in ("", "_per_state")]
+    print(f"| {r['env']} | {r['seed']} | {r['demos']['best_return']:g} | {policy} | {rw['val_accuracy']:.3f} "
+          f"| {spearman[0]} | {spearman[1]} |")
+
+
 def main(run_dirs):
+    if any("NoFrameskip" in os.path.basename(os.path.normpath(d)) for d in run_dirs):
+        print("| game | seed | best demo | T-REX score (30 games) | val acc | Spearman of summed r_hat: all / demos / "
+              "held out | the same, mean r_hat per state |")
+        print("|---|---|---|---|---|---|---|")
+        for run_dir in run_dirs:
+            out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", os.path.basename(os.path.normpath(run_dir)))
+            os.makedirs(out, exist_ok=True)
+            collect_atari(run_dir, out)
+        return
     print("| env | stage | seed | best demo distance (ours / paper) | T-REX distance (ours / paper) | ratio to best demo (ours / paper) "
           "| T-REX true return | val acc | Spearman all / held out |")
     print("|---|---|---|---|---|---|---|---|---|")
@@ -38,26 +91,9 @@ def main(run_dirs):
         for f in ("results.json", "extrapolation.png"):
             shutil.copy(os.path.join(run_dir, f), out)
         r = json.load(open(os.path.join(run_dir, "results.json")))
-        events = EventAccumulator(run_dir).Reload()
-        distance = events.Scalars("charts/episodic_distance")
-        learned = events.Scalars("charts/learned_episodic_return")
-        fig, ax = plt.subplots(figsize=(6, 3.5))
-        steps = [e.step for e in distance]
-        ax.plot(steps[len(steps) - len(smooth([e.value for e in distance])):], smooth([e.value for e in distance]),
-                c="tab:blue", label="true forward distance")
-        ax.axhline(r["demos"]["best_distance"], c="tab:red", ls="--", label="best demo distance")
-        ax.set_xlabel("PPO steps")
-        ax.set_ylabel("forward distance")
-        ax2 = ax.twinx()
-        ax2.plot(steps[len(steps) - len(smooth([e.value for e in learned])):], smooth([e.value for e in learned]),
-                 c="tab:gray", alpha=0.6, label="learned return")
-        ax2.set_ylabel("learned return")
-        handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
-        ax.legend(handles=handles, loc="lower right", fontsize=8)
-        ax.set_title(f"{r['env']} stage {r['stage']}, seed {r['seed']} (10-episode moving average)")
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, "learning_curve.png"), dpi=110)
-        plt.close(fig)
+        plot_learning_curve(EventAccumulator(run_dir).Reload(), "charts/episodic_distance", "forward distance",
+                            r["demos"]["best_distance"], f"{r['env']} stage {r['stage']}, seed {r['seed']}",
+                            os.path.join(out, "learning_curve.png"))
         paper_demo, paper_trex = PAPER.get((r["env"], r["stage"]), (float("nan"), float("nan")))
         p, d = r["policy"], r["demos"]
         print(f"| {r['env']} | {r['stage']} | {r['seed']} | {d['best_distance']:.2f} / {paper_demo:.2f} "

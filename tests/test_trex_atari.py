@@ -128,10 +128,18 @@ def test_authors_reward_loads_strictly(tmp_path):
 @pytest.mark.skipif(not (os.path.exists(AUTHORS_PARAMS) and os.path.exists(SHIPPED)),
                     reason="reference reward or shipped Breakout demos absent")
 def test_authors_reward_rises_with_the_score_of_shipped_demos():
+    """SPEC §4: the authors' Breakout reward, on our preprocessing, rises as bricks go and ranks the
+    shipped games (12 demos + 51 extrapolation games) by score. Measured: Spearman(score, mean r_hat per
+    state) 0.83; within each scoring game Spearman(t, r_t) 0.95 .. 0.99, median 0.99. Its summed return
+    ranks them backwards (-0.71): r_hat is about -4 .. 0 per state, longer games score more, and the
+    equal-length pairs it was trained on leave that constant free (README, "Predicted returns on Atari")."""
     net = ta.load_reward_model(AUTHORS_PARAMS, ENV, "cpu")
     demos = ta.load_demos(SHIPPED, ENV)
-    pred = [ta.per_state_rewards(net, d.frames, ta.MASKS["Breakout"], "cpu").sum() for d in demos]
-    assert ta.spearman([d.true_return for d in demos], pred) >= 0.6
+    assert len(demos) == 63 and sum(d.extrapolation for d in demos) == 51
+    rewards = [ta.per_state_rewards(net, d.frames, ta.MASKS["Breakout"], "cpu") for d in demos]
+    assert ta.spearman([d.true_return for d in demos], [r.mean() for r in rewards]) >= 0.75
+    rise = [ta.spearman(np.arange(len(r)), r) for r, d in zip(rewards, demos) if d.true_return > 0]
+    assert np.median(rise) >= 0.95 and min(rise) >= 0.9
 
 
 # ---- demo files: replay, cache, frames form, divergence ----
@@ -204,7 +212,8 @@ def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
     run_dir = tmp_path / "runs" / "tiny"
     results = json.loads((run_dir / "results.json").read_text())
     assert results["algo"] == "trex" and results["env"] == ENV and results["num_demos"] == 3
-    assert set(results["reward"]) >= {"val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout"}
+    assert set(results["reward"]) >= {"val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout",
+                                         "spearman_all_per_state", "spearman_heldout_per_state"}
     assert results["policy"]["episodes"] == 1 and "best_episode" in results["policy"]
     assert results["total_timesteps"] == 256 and results["demos"]["best_return"] == max(
         t["true_return"] for t in results["reward"]["trajectories"] if t["demo"])
