@@ -125,6 +125,30 @@ def test_authors_reward_loads_strictly(tmp_path):
         ta.load_reward_model(str(tmp_path / "bad.params"), ENV, "cpu")
 
 
+def test_per_state_ranking_is_free_of_the_constant_that_pairs_leave_open(tmp_path):
+    """Two rewards that differ by a constant train identically on equal-length pairs. On games that get
+    longer as they score more, the summed return flips with the constant's sign; the mean per state not."""
+    class BrightnessPlus(torch.nn.Module):
+        def __init__(self, c):
+            super().__init__()
+            self.c = c
+
+        def forward(self, x):
+            return x.mean((1, 2, 3)) + self.c
+
+    demos = [ta.Demo(f"{i:05d}", float(i), np.full((20 + 10 * i, 84, 84), 20 * i, np.uint8), i >= 3) for i in range(6)]
+    metrics = {}
+    for c in (-1.0, 1.0):
+        writer = ta.SummaryWriter(str(tmp_path / f"c{c}"))
+        metrics[c] = ta.evaluate_reward(BrightnessPlus(c), demos, 1.0, ta.MASKS["Breakout"], "cpu", str(tmp_path),
+                                        writer, ENV, "gt", attention=False)
+        writer.close()
+    assert metrics[-1.0]["spearman_all"] == pytest.approx(-1.0) and metrics[1.0]["spearman_all"] == pytest.approx(1.0)
+    for c in (-1.0, 1.0):
+        assert metrics[c]["spearman_all_per_state"] == pytest.approx(1.0)
+        assert metrics[c]["spearman_heldout_per_state"] == pytest.approx(1.0)
+
+
 @pytest.mark.skipif(not (os.path.exists(AUTHORS_PARAMS) and os.path.exists(SHIPPED)),
                     reason="reference reward or shipped Breakout demos absent")
 def test_authors_reward_rises_with_the_score_of_shipped_demos():
