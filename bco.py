@@ -460,7 +460,7 @@ def main():
     args = tyro.cli(Args)
     silence_settotalmass_warning()
     # Adam's L2 term drives the weights of dead units geometrically to 0, through float32's denormal
-    # range, where a CPU forward pass is ~70x slower (the Breakout IDM slowed from 0.12 to 0.5 s per step)
+    # range, where CPU convolutions crawl (the Breakout IDM slowed from 0.12 to 0.5 s per step)
     torch.set_flush_denormal(True)
     try:
         run(args)
