@@ -1,11 +1,13 @@
 """Copy finished runs into docs/results/ and print their table rows.
 
     python docs/collect_results.py runs/HalfCheetah-v5__trex__s1__gt__1 runs/Hopper-v5__trex__s1__gt__1
+    python docs/collect_results.py runs/BreakoutNoFrameskip-v4__trex__gt__1 --true-reward-run runs/gen_demos__BreakoutNoFrameskip-v4__1
 
 For each run: results.json and extrapolation.png (Atari: also attention.png) are copied, and
 learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
-full-game score; beside it the learned return of the training episodes). An Atari run whose PPO is
-still going gets its curve so far and a row marked "in progress".
+full-game score; beside it the learned return of the training episodes and, with --true-reward-run,
+the demonstrator's PPO on the true reward). An Atari run whose PPO is still going gets its curve so far
+and a row marked "in progress".
 """
 import json
 import os
@@ -29,12 +31,25 @@ def smooth(values, window=10):
     return np.convolve(values, np.ones(window) / window, mode="valid") if len(values) >= window else np.asarray(values)
 
 
-def plot_learning_curve(events, true_tag, true_label, best_demo, title, path):
-    true, learned = events.Scalars(true_tag), events.Scalars("charts/learned_episodic_return")
+def without_replayed(series):
+    """A resumed run logs again the steps after its last checkpoint; keep the copy the run went on from."""
+    kept = []
+    for event in series:
+        while kept and kept[-1].step > event.step:
+            kept.pop()
+        kept.append(event)
+    return kept
+
+
+def plot_learning_curve(events, true_tag, true_label, best_demo, title, path, true_reward_events=None):
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax2 = ax.twinx()
-    for series, axis, style in ((true, ax, dict(c="tab:blue", label=true_label)),
-                                (learned, ax2, dict(c="tab:gray", alpha=0.6, label="learned return"))):
+    curves = [(events, true_tag, ax, dict(c="tab:blue", label=f"T-REX: {true_label}")),
+              (events, "charts/learned_episodic_return", ax2, dict(c="tab:gray", alpha=0.6, label="T-REX: learned return"))]
+    if true_reward_events:
+        curves.append((true_reward_events, true_tag, ax, dict(c="tab:green", alpha=0.8, label="PPO on the true score")))
+    for source, tag, axis, style in curves:
+        series = without_replayed(source.Scalars(tag))
         steps, values = [e.step for e in series], smooth([e.value for e in series])
         axis.plot(steps[len(steps) - len(values):], values, **style)
     ax.axhline(best_demo, c="tab:red", ls="--", label="best demo")
@@ -42,14 +57,21 @@ def plot_learning_curve(events, true_tag, true_label, best_demo, title, path):
     ax.set_ylabel(true_label)
     ax2.set_ylabel("learned return")
     handles = ax.get_legend_handles_labels()[0] + ax2.get_legend_handles_labels()[0]
-    ax.legend(handles=handles, loc="lower right", fontsize=8)
+    ax.legend(handles=handles, loc="best", fontsize=8)
     ax.set_title(title + " (10-episode moving average)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def collect_atari(run_dir, out):
+def score_per_window(events, window=500_000):
+    """Mean true score of the training games in each window of agent steps."""
+    series = without_replayed(events.Scalars("charts/episodic_return"))
+    steps, values = np.array([e.step for e in series]), np.array([e.value for e in series])
+    return [f"{values[(steps > a) & (steps <= a + window)].mean():.1f}" for a in range(0, int(steps.max()), window)]
+
+
+def collect_atari(run_dir, out, true_reward_run):
     """Atari T-REX: paper Table 1 reports the mean score of the final policy (Breakout 221.3, best demo 32)."""
     for f in ("results.json", "extrapolation.png", "attention.png"):
         if os.path.exists(os.path.join(run_dir, f)):
@@ -59,9 +81,12 @@ def collect_atari(run_dir, out):
     rw, p = r["reward"], r["policy"]
     policy = "not run"
     if "charts/episodic_return" in events.Tags()["scalars"]:
+        true_reward_events = EventAccumulator(true_reward_run).Reload() if true_reward_run else None
         plot_learning_curve(events, "charts/episodic_return", "true game score", r["demos"]["best_return"],
-                            f"{r['env']}, seed {r['seed']}", os.path.join(out, "learning_curve.png"))
-        last = [e.value for e in events.Scalars("charts/episodic_return")[-50:]]
+                            f"{r['env']}, seed {r['seed']}", os.path.join(out, "learning_curve.png"), true_reward_events)
+        print(f"mean score of the training games per 500k agent steps: T-REX {', '.join(score_per_window(events))}"
+              + (f"; PPO on the true score {', '.join(score_per_window(true_reward_events))}" if true_reward_run else ""))
+        last = [e.value for e in without_replayed(events.Scalars("charts/episodic_return"))[-50:]]
         policy = f"in progress: {events.Scalars('charts/SPS')[-1].step:,} steps, last 50 training games {np.mean(last):.1f}"
     if p:
         policy = f"{p['mean_return']:.1f} ± {p['std_return']:.1f} (best game {p['best_episode']:g})"
@@ -71,7 +96,13 @@ def collect_atari(run_dir, out):
           f"| {spearman[0]} | {spearman[1]} |")
 
 
-def main(run_dirs):
+def main(argv):
+    true_reward_run = None
+    if "--true-reward-run" in argv:  # Atari: draw PPO on the true reward (gen_demos_ppo.py's run) beside T-REX
+        i = argv.index("--true-reward-run")
+        true_reward_run, run_dirs = argv[i + 1], argv[:i] + argv[i + 2:]
+    else:
+        run_dirs = argv
     if any("NoFrameskip" in os.path.basename(os.path.normpath(d)) for d in run_dirs):
         print("| game | seed | best demo | T-REX score (30 games) | val acc | Spearman of summed r_hat: all / demos / "
               "held out | the same, mean r_hat per state |")
@@ -79,7 +110,7 @@ def main(run_dirs):
         for run_dir in run_dirs:
             out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", os.path.basename(os.path.normpath(run_dir)))
             os.makedirs(out, exist_ok=True)
-            collect_atari(run_dir, out)
+            collect_atari(run_dir, out, true_reward_run)
         return
     print("| env | stage | seed | best demo distance (ours / paper) | T-REX distance (ours / paper) | ratio to best demo (ours / paper) "
           "| T-REX true return | val acc | Spearman all / held out |")
