@@ -45,7 +45,7 @@ def plot_learning_curve(events, true_tag, true_label, best_demo, title, path, tr
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax2 = ax.twinx()
     curves = [(events, true_tag, ax, dict(c="tab:blue", label=f"T-REX: {true_label}")),
-              (events, "charts/learned_episodic_return", ax2, dict(c="tab:gray", alpha=0.6, label="T-REX: learned return"))]
+              (events, "charts/learned_episodic_return", ax2, dict(c="tab:gray", alpha=0.45, lw=0.8, label="T-REX: learned return"))]
     if true_reward_events:
         curves.append((true_reward_events, true_tag, ax, dict(c="tab:green", alpha=0.8, label="PPO on the true score")))
     for source, tag, axis, style in curves:
@@ -64,9 +64,9 @@ def plot_learning_curve(events, true_tag, true_label, best_demo, title, path, tr
     plt.close(fig)
 
 
-def score_per_window(events, window=500_000):
-    """Mean true score of the training games in each window of agent steps."""
-    series = without_replayed(events.Scalars("charts/episodic_return"))
+def mean_per_window(events, tag, window=500_000):
+    """Mean of a per-game tag over the training games in each window of agent steps."""
+    series = without_replayed(events.Scalars(tag))
     steps, values = np.array([e.step for e in series]), np.array([e.value for e in series])
     return [f"{values[(steps > a) & (steps <= a + window)].mean():.1f}" for a in range(0, int(steps.max()), window)]
 
@@ -84,8 +84,10 @@ def collect_atari(run_dir, out, true_reward_run):
         true_reward_events = EventAccumulator(true_reward_run).Reload() if true_reward_run else None
         plot_learning_curve(events, "charts/episodic_return", "true game score", r["demos"]["best_return"],
                             f"{r['env']}, seed {r['seed']}", os.path.join(out, "learning_curve.png"), true_reward_events)
-        print(f"mean score of the training games per 500k agent steps: T-REX {', '.join(score_per_window(events))}"
-              + (f"; PPO on the true score {', '.join(score_per_window(true_reward_events))}" if true_reward_run else ""))
+        print(f"training games, mean per 500k agent steps: T-REX score {', '.join(mean_per_window(events, 'charts/episodic_return'))}"
+              f", learned return {', '.join(mean_per_window(events, 'charts/learned_episodic_return'))}"
+              + (f"; PPO on the true score: score {', '.join(mean_per_window(true_reward_events, 'charts/episodic_return'))}"
+                 if true_reward_run else ""))
         last = [e.value for e in without_replayed(events.Scalars("charts/episodic_return"))[-50:]]
         policy = f"in progress: {events.Scalars('charts/SPS')[-1].step:,} steps, last 50 training games {np.mean(last):.1f}"
     if p:
