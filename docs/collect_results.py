@@ -87,7 +87,7 @@ def collect_atari(run_dir, out, true_reward_run):
         print(f"training games, mean per 500k agent steps: T-REX score {', '.join(mean_per_window(events, 'charts/episodic_return'))}"
               f", learned return {', '.join(mean_per_window(events, 'charts/learned_episodic_return'))}"
               + (f"; PPO on the true score: score {', '.join(mean_per_window(true_reward_events, 'charts/episodic_return'))}"
-                 if true_reward_run else ""))
+                 if true_reward_events else ""))
         last = [e.value for e in without_replayed(events.Scalars("charts/episodic_return"))[-50:]]
         policy = f"in progress: {events.Scalars('charts/SPS')[-1].step:,} steps, last 50 training games {np.mean(last):.1f}"
     if p:
