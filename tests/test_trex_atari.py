@@ -154,8 +154,8 @@ def test_per_state_ranking_is_free_of_the_constant_that_pairs_leave_open(tmp_pat
 def test_authors_reward_rises_with_the_score_of_shipped_demos():
     """SPEC §4: the authors' Breakout reward, on our preprocessing, rises as bricks go and ranks the
     shipped games (12 demos + 51 extrapolation games) by score. Measured: Spearman(score, mean r_hat per
-    state) 0.83; within each scoring game Spearman(t, r_t) 0.95 .. 0.99, median 0.99. Its summed return
-    ranks them backwards (-0.71): r_hat is about -4 .. 0 per state, longer games score more, and the
+    state) 0.83; within each scoring game Spearman(t, r_t) min 0.95, median 0.99. Its summed return
+    ranks them backwards (-0.71): r_hat is negative per state (-4.78 .. -0.33), longer games score more, and the
     equal-length pairs it was trained on leave that constant free (README, "Predicted returns on Atari")."""
     net = ta.load_reward_model(AUTHORS_PARAMS, ENV, "cpu")
     demos = ta.load_demos(SHIPPED, ENV)
