@@ -84,6 +84,9 @@ class Args:
     """MuJoCo: PPO updates between two policy checkpoints; None: the env's entry in SCHEDULES"""
     num_checkpoints: Optional[int] = None
     """MuJoCo: number of checkpoints, training stops at the last; None: the env's entry in SCHEDULES"""
+    checkpoint_update_1: bool = False
+    """MuJoCo: also checkpoint the policy after update 1, a near-random demonstrator (Baselines' ppo2 saves one at
+    update 1, so the authors' worst MuJoCo demos came from it)"""
     min_demo_steps: int = 1000
     """MuJoCo: each checkpoint is rolled out for full episodes until at least this many steps"""
     demo_updates: Optional[list[int]] = None
@@ -619,7 +622,7 @@ def train_mujoco(args, run_name, writer, resume_path):
         sps = int((global_step - start_step) / (time.time() - start_time))
         writer.add_scalar("charts/SPS", sps, global_step)
 
-        if update % checkpoint_every == 0:
+        if update % checkpoint_every == 0 or (update == 1 and args.checkpoint_update_1):
             torch.save({"agent": agent.state_dict(), "obs_rms": obs_rms.state_dict(), "update": update,
                         "global_step": global_step, "env": args.env},
                        os.path.join(ckpt_dir, f"update_{update:05d}.pt"))
@@ -641,6 +644,7 @@ def train_mujoco(args, run_name, writer, resume_path):
         "seed": args.seed,
         "checkpoint_every": checkpoint_every,
         "num_checkpoints": num_checkpoints,
+        "checkpoint_update_1": args.checkpoint_update_1,
         "min_demo_steps": args.min_demo_steps,
         "command": "python " + " ".join(sys.argv),
         "versions": {"numpy": np.__version__, "torch": torch.__version__, "gymnasium": gym.__version__,

@@ -10,7 +10,7 @@ import trex_atari as ta
 from conftest import REPO, run_script
 
 # the authors' files (SPEC §4) live beside the checkout, never in it; TREX_REFERENCE_DIR points elsewhere
-REFERENCE = os.environ.get("TREX_REFERENCE_DIR", os.path.join(os.path.dirname(REPO), "shared", "reference", "icml2019_trex"))
+REFERENCE = os.path.join(REPO, "reference", "icml2019_trex")
 AUTHORS_PARAMS = os.path.join(REFERENCE, "breakout_progress_masking.params")
 HUMAN_LABELS = os.path.join(REFERENCE, "breakout_human_rankings.csv")
 SHIPPED = os.path.join(REPO, "demos", "BreakoutNoFrameskip-v4.npz")
