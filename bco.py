@@ -11,6 +11,7 @@ on MuJoCo and Atari (chosen from the env id), fed the same demo files as trex_mu
    paper; Atari: all 12 demos). BCO(alpha): --iterations rounds of alpha * pre-steps policy steps added
    to the inverse model's data, relabel, re-clone; alpha = 0 is the paper's.
 """
+
 import hashlib
 import json
 import os
@@ -20,8 +21,8 @@ import time
 from dataclasses import dataclass
 from typing import Annotated, Optional
 
-# The frame resize is two small matmuls per step; OpenBLAS threads waking for each made env steps
-# 20x slower on a busy 2-core machine. Set before numpy loads.
+# The frame resize is two small matmuls per step; OpenBLAS threads waking for each can make env steps
+# many times slower when the cores are busy. Set before numpy loads.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import ale_py  # noqa: E402
@@ -37,6 +38,8 @@ from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
 gym.register_envs(ale_py)
 
+EVAL_SEED_OFFSET = 17  # evaluation env seeds: seed * 1000 + EVAL_SEED_OFFSET + episode, apart from training seeds
+HERE = os.path.dirname(os.path.abspath(__file__))
 STAGES = {"HalfCheetah-v5": (9, 12, 24), "Hopper-v5": (9, 12, 18), "Ant-v5": (12, 40)}
 # the same env options as gen_demos_ppo.py and trex_mujoco.py (Ant-v5 without contact forces, 27-d)
 ENV_KWARGS = {"Ant-v5": {"include_cfrc_ext_in_observation": False}}
@@ -48,8 +51,8 @@ class Args:
     """MuJoCo id (HalfCheetah-v5, ...) or Atari id (BreakoutNoFrameskip-v4, ...)"""
     stage: int = 1
     """MuJoCo: paper stage; BCO clones the best of its worst-N demos (paper §5.1)"""
-    demos: Optional[str] = None
-    """demo file from gen_demos_ppo.py; None: the shipped demos/<env>.npz"""
+    demos: str = os.path.join(HERE, "demos", "HalfCheetah-v5.npz")
+    """demo file from gen_demos_ppo.py (default: the shipped demos/<env>.npz beside this script)"""
     seed: int = 1
     """seed of the random interaction, the networks and evaluation"""
     pre_steps: int = 20_000
@@ -68,31 +71,60 @@ class Args:
     """BCO(alpha): each post-demonstration round adds alpha * pre_steps policy steps"""
     iterations: int = 0
     """post-demonstration rounds (0: the paper's BCO(0))"""
-    eval_episodes: Optional[int] = None
-    """stochastic evaluation episodes; None: 5 (MuJoCo) / 30 full games (Atari), as the T-REX scripts"""
+    eval_episodes: int = 5
+    """stochastic evaluation episodes (default: 5 MuJoCo, 30 full games Atari: the T-REX scripts', paper App. B, §5.2)"""
     run_name: Optional[str] = None
     """folder under runs/; None: <env>__bco__<seed>__<unix time>"""
     cuda: bool = True
     """Atari: use the GPU when there is one"""
 
 
+def env_from_argv(argv, default):
+    """The --env (or --env-id) value on the command line, read before tyro parses the rest."""
+    for i, arg in enumerate(argv):
+        if arg in ("--env", "--env-id") and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(("--env=", "--env-id=")):
+            return arg.split("=", 1)[1]
+    return default
+
+
+def env_defaults(env_id):
+    """The Args defaults that depend on the env: its shipped demo file and the evaluation episodes. An unknown
+    env gets the MuJoCo values (run() then rejects it in one line)."""
+    atari = env_id in gym.registry and is_atari(env_id)
+    return {"demos": os.path.join(HERE, "demos", f"{env_id}.npz"), "eval_episodes": 30 if atari else 5}
+
+
+def is_atari(env_id):
+    return "ale_py" in str(gym.spec(env_id).entry_point)
+
+
 class UserError(Exception):
-    """Bad input: reported as one line, non-zero exit."""
+    """Bad input: reported as one line, exit status 1."""
 
 
 def save_atomic(path, save_fn):
+    """Write through a temp name so that a killed run never leaves a half-written file."""
     tmp = path + ".tmp"
     save_fn(tmp)
     os.replace(tmp, path)
 
 
 def silence_settotalmass_warning():
-    mujoco.set_mju_user_warning(lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr))
+    """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
+    warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
+    mujoco.set_mju_user_warning(
+        lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr)
+    )
 
 
 # ---- Env makers (the T-REX scripts' stacks) ----
 def make_mujoco_env(env_id):
-    return gym.make(env_id, **ENV_KWARGS.get(env_id, {}))
+    def thunk():
+        return gym.make(env_id, **ENV_KWARGS.get(env_id, {}))
+
+    return thunk
 
 
 class NoopReset(gym.Wrapper):
@@ -170,11 +202,16 @@ class WarpFrame(gym.ObservationWrapper):
 
 
 def make_atari_env(env_id):
-    """SPEC §3 stack without episodic life: NoopReset(30) -> MaxAndSkip(4) -> FireReset -> 84x84 -> stack 4."""
-    env = MaxAndSkip(NoopReset(gym.make(env_id)))
-    if "FIRE" in env.unwrapped.get_action_meanings():
-        env = FireReset(env)
-    return FrameStackObservation(WarpFrame(env), 4)
+    """Baselines' Atari stack, as the authors' code used it, without episodic life (BCO plays and is evaluated on
+    full games): NoopReset(30) -> MaxAndSkip(4) -> FireReset -> gray 84x84 -> stack of 4 (oldest first)."""
+
+    def thunk():
+        env = MaxAndSkip(NoopReset(gym.make(env_id)))
+        if "FIRE" in env.unwrapped.get_action_meanings():
+            env = FireReset(env)
+        return FrameStackObservation(WarpFrame(env), 4)
+
+    return thunk
 
 
 # ---- Demonstrations: state pairs (s_t, s_{t+1}) within episodes; actions only for a marked report ----
@@ -182,6 +219,7 @@ def make_atari_env(env_id):
 class Transitions:
     """Observations and where each transition's s_t is (s_{t+1} is the next one); never across an
     episode end."""
+
     obs: np.ndarray  # MuJoCo (N, obs_dim) float32; Atari (N, 84, 84) uint8 frames
     now: np.ndarray  # (M,) index of s_t (MuJoCo: a row of obs; Atari: the newest frame of the stack)
     first: np.ndarray  # Atari: (M,) index of the episode's first frame, for the stack padding
@@ -202,11 +240,14 @@ def read_demo_file(path, env_id):
             data = {k: f[k] for k in f.files}
         meta = json.loads(str(data["meta"]))
     except Exception as e:
-        raise UserError(f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a demo "
-                        f"file; {make}") from None
+        raise UserError(
+            f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a demo file; {make}"
+        ) from None
     if meta.get("env_id") != env_id:
-        raise UserError(f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
-                        f"{meta.get('env_id')} or a demo file for {env_id}")
+        raise UserError(
+            f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
+            f"{meta.get('env_id')} or a demo file for {env_id}"
+        )
     return data, meta
 
 
@@ -217,8 +258,10 @@ def load_mujoco_demo(path, env_id, stage):
     if missing:
         raise UserError(f"'{path}' is not a MuJoCo demo file (missing {', '.join(missing)})")
     if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
-        raise UserError(f"demo file '{path}' was made with env options {meta.get('env_kwargs', {})}, this script "
-                        f"uses {ENV_KWARGS.get(env_id, {})}; regenerate it with: python gen_demos_ppo.py --env {env_id}")
+        raise UserError(
+            f"demo file '{path}' was made with env options {meta.get('env_kwargs', {})}, this script "
+            f"uses {ENV_KWARGS.get(env_id, {})}; regenerate it with: python gen_demos_ppo.py --env {env_id}"
+        )
     if env_id not in STAGES or not 1 <= stage <= len(STAGES[env_id]):
         raise UserError(f"{env_id} has no stage {stage} (stages: {STAGES.get(env_id, 'none')})")
     num = STAGES[env_id][stage - 1]
@@ -251,10 +294,13 @@ def load_atari_demos(path, env_id):
     actions = None
     if "frames" not in data:  # the replay form knows the actions: kept only to report the model's accuracy
         aptr = data["episode_ptr"]
-        actions = np.concatenate([data["actions"][aptr[i]:aptr[i + 1]] for i in np.flatnonzero(keep)]).astype(np.int64)
+        actions = np.concatenate([data["actions"][aptr[i] : aptr[i + 1]] for i in np.flatnonzero(keep)]).astype(np.int64)
     scores = data["episode_return"][keep]
-    return Transitions(frames, now, first, actions), {"return": float(scores.max()), "mean_return": float(scores.mean()),
-                                                                "num_demos": int(keep.sum())}
+    return Transitions(frames, now, first, actions), {
+        "return": float(scores.max()),
+        "mean_return": float(scores.mean()),
+        "num_demos": int(keep.sum()),
+    }
 
 
 def cached_replay(data, meta, env_id, path):
@@ -270,10 +316,10 @@ def cached_replay(data, meta, env_id, path):
     ptr, chunks, frame_ptr = data["episode_ptr"], [], [0]
     print(f"replaying {len(ptr) - 1} episodes of {path} ...", flush=True)
     for i in range(len(ptr) - 1):
-        env = make_atari_env(env_id)
+        env = make_atari_env(env_id)()
         obs, _ = env.reset(seed=int(data["episode_seed"][i]))
         frames, score = [obs[-1]], 0.0
-        for action in data["actions"][ptr[i]:ptr[i + 1]]:
+        for action in data["actions"][ptr[i] : ptr[i + 1]]:
             obs, reward, terminated, truncated, _ = env.step(int(action))
             frames.append(obs[-1])
             score += reward
@@ -281,9 +327,11 @@ def cached_replay(data, meta, env_id, path):
                 break
         env.close()
         if score != data["episode_return"][i] or len(frames) != ptr[i + 1] - ptr[i] + 1:
-            raise UserError(f"replay of episode {data['episode_name'][i]} in '{path}' gave score {score:g}, the file "
-                            f"says {data['episode_return'][i]:g} (made with ale-py {meta.get('versions', {}).get('ale_py', '?')}, "
-                            f"this is ale-py {ale_py.__version__}); regenerate it with gen_demos_ppo.py")
+            raise UserError(
+                f"replay of episode {data['episode_name'][i]} in '{path}' gave score {score:g}, the file "
+                f"says {data['episode_return'][i]:g} (made with ale-py {meta.get('versions', {}).get('ale_py', '?')}, "
+                f"this is ale-py {ale_py.__version__}); regenerate it with gen_demos_ppo.py"
+            )
         chunks.append(np.asarray(frames))
         frame_ptr.append(frame_ptr[-1] + len(frames))
     frames, frame_ptr = np.concatenate(chunks), np.asarray(frame_ptr, np.int64)
@@ -323,9 +371,12 @@ def collect(env, policy, steps, seed, atari):
 
 def merge(a, b):
     offset = len(a.obs)
-    return Transitions(np.concatenate([a.obs, b.obs]), np.concatenate([a.now, b.now + offset]),
-                       np.concatenate([a.first, b.first + offset]),
-                       np.concatenate([a.actions, b.actions]))
+    return Transitions(
+        np.concatenate([a.obs, b.obs]),
+        np.concatenate([a.now, b.now + offset]),
+        np.concatenate([a.first, b.first + offset]),
+        np.concatenate([a.actions, b.actions]),
+    )
 
 
 # ---- Networks: inverse dynamics model and policy ----
@@ -344,10 +395,16 @@ class DQNNet(nn.Module):
     def __init__(self, in_channels, num_actions):
         super().__init__()
         self.net = nn.Sequential(
-            nn.Conv2d(in_channels, 32, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(64, 64, 3, stride=1), nn.ReLU(),
-            nn.Flatten(), nn.Linear(64 * 7 * 7, 512), nn.ReLU(), nn.Linear(512, num_actions),
+            nn.Conv2d(in_channels, 32, 8, stride=4),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1),
+            nn.ReLU(),
+            nn.Flatten(),
+            nn.Linear(64 * 7 * 7, 512),
+            nn.ReLU(),
+            nn.Linear(512, num_actions),
         )
 
     def forward(self, x):
@@ -423,8 +480,8 @@ def idm_quality(predicted, true, atari):
 
 
 # ---- Evaluation (as the T-REX scripts: MuJoCo 5 rollouts, distance and return; Atari 30 full games) ----
-def evaluate(policy_net, env_id, atari, domain, episodes, seed):
-    env = make_atari_env(env_id) if atari else make_mujoco_env(env_id)
+def evaluate_policy(policy_net, env_id, atari, domain, episodes, seed):
+    env = (make_atari_env(env_id) if atari else make_mujoco_env(env_id))()
     generator = torch.Generator().manual_seed(seed)
     returns, distances = [], []
     for ep in range(episodes):
@@ -447,8 +504,12 @@ def evaluate(policy_net, env_id, atari, domain, episodes, seed):
         if not atari:
             distances.append(float(info["x_position"]))
     env.close()
-    result = {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
-              "returns": [float(r) for r in returns]}
+    result = {
+        "episodes": episodes,
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "returns": [float(r) for r in returns],
+    }
     if atari:
         result["best_episode"] = float(np.max(returns))
     else:
@@ -457,7 +518,8 @@ def evaluate(policy_net, env_id, atari, domain, episodes, seed):
 
 
 def main():
-    args = tyro.cli(Args)
+    env = env_from_argv(sys.argv[1:], Args.env)
+    args = tyro.cli(Args, default=Args(env=env, **env_defaults(env)))
     silence_settotalmass_warning()
     # Adam's L2 term drives the weights of dead units geometrically to 0, through float32's denormal
     # range, where CPU convolutions crawl (the Breakout IDM slowed from 0.12 to 0.5 s per step)
@@ -472,12 +534,14 @@ def run(args):
     t0 = time.time()
     command = "python " + " ".join(sys.argv)
     if args.env not in gym.registry:
-        raise UserError(f"unknown env '{args.env}'; use a MuJoCo id such as HalfCheetah-v5 or an Atari id such as "
-                        f"BreakoutNoFrameskip-v4")
-    atari = "ale_py" in str(gym.spec(args.env).entry_point)
-    demo_path = args.demos or os.path.join(os.path.dirname(os.path.abspath(__file__)), "demos", f"{args.env}.npz")
-    demo, demo_info = load_atari_demos(demo_path, args.env) if atari else load_mujoco_demo(demo_path, args.env, args.stage)
-    episodes = args.eval_episodes or (30 if atari else 5)
+        raise UserError(
+            f"unknown env '{args.env}'; use a MuJoCo id such as HalfCheetah-v5 or an Atari id such as BreakoutNoFrameskip-v4"
+        )
+    if args.eval_episodes < 1:
+        raise UserError(f"--eval-episodes must be at least 1, not {args.eval_episodes}")
+    atari = is_atari(args.env)
+    demo, demo_info = load_atari_demos(args.demos, args.env) if atari else load_mujoco_demo(args.demos, args.env, args.stage)
+    episodes = args.eval_episodes
     run_name = args.run_name or f"{args.env}__bco__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
     os.makedirs(run_dir, exist_ok=True)
@@ -489,11 +553,13 @@ def run(args):
         torch.set_num_threads(1)
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    env = make_atari_env(args.env) if atari else make_mujoco_env(args.env)
+    env = (make_atari_env(args.env) if atari else make_mujoco_env(args.env))()
     env.action_space.seed(args.seed)
     rng = np.random.default_rng(args.seed)
-    print(f"{args.env}: BCO on {len(demo.now)} demo transitions ({demo_info['num_demos']} demos"
-          f"{'' if atari else ', the best of stage ' + str(args.stage)}); {args.pre_steps:,} random steps")
+    print(
+        f"{args.env}: BCO on {len(demo.now)} demo transitions ({demo_info['num_demos']} demos"
+        f"{'' if atari else ', the best of stage ' + str(args.stage)}); {args.pre_steps:,} random steps"
+    )
 
     # 1. pre-demonstration interaction: a uniform-random policy; 10 % held out to measure the model
     random_data = collect(env, lambda obs: env.action_space.sample(), args.pre_steps, args.seed, atari)
@@ -508,34 +574,71 @@ def run(args):
         idm, policy_net = MLP(2 * obs_dim, act_dim), MLP(obs_dim, 2 * act_dim)
 
     held = rng.permutation(len(random_data.now))
-    held_out, idm_rows = held[: len(held) // 10], held[len(held) // 10:]
+    held_out, idm_rows = held[: len(held) // 10], held[len(held) // 10 :]
     data = random_data
     history = []
     for round_ in range(args.iterations + 1):
         # 2. inverse dynamics model on the interaction transitions
-        idm_loss = train(idm, lambda rows: domain.idm_input(data, idm_rows[rows]), data.actions[idm_rows],
-                         domain.idm_loss, args.idm_steps, args, rng, writer, f"idm_round{round_}")
-        held_quality = idm_quality(predict(idm, lambda rows: domain.idm_input(random_data, held_out[rows]),
-                                           len(held_out), domain), random_data.actions[held_out], atari)
+        idm_loss = train(
+            idm,
+            lambda rows: domain.idm_input(data, idm_rows[rows]),
+            data.actions[idm_rows],
+            domain.idm_loss,
+            args.idm_steps,
+            args,
+            rng,
+            writer,
+            f"idm_round{round_}",
+        )
+        held_quality = idm_quality(
+            predict(idm, lambda rows: domain.idm_input(random_data, held_out[rows]), len(held_out), domain),
+            random_data.actions[held_out],
+            atari,
+        )
         # 3. label the demo state pairs, then behaviour-clone on them
         inferred = predict(idm, lambda rows: domain.idm_input(demo, rows), len(demo.now), domain)
         demo_quality = idm_quality(inferred, demo.actions, atari) if demo.actions is not None else None  # report only
-        bc_loss = train(policy_net, lambda rows: domain.states(demo, rows), inferred, domain.bc_loss, args.bc_steps,
-                        args, rng, writer, f"bc_round{round_}")
+        bc_loss = train(
+            policy_net,
+            lambda rows: domain.states(demo, rows),
+            inferred,
+            domain.bc_loss,
+            args.bc_steps,
+            args,
+            rng,
+            writer,
+            f"bc_round{round_}",
+        )
         name = "accuracy" if atari else "mse"
-        print(f"round {round_}: inverse model held-out random {name} {held_quality:.3f}"
-              + ("" if demo_quality is None else f", on demo transitions {demo_quality:.3f} (demo actions used for this report only)"))
+        print(
+            f"round {round_}: inverse model held-out random {name} {held_quality:.3f}"
+            + (
+                ""
+                if demo_quality is None
+                else f", on demo transitions {demo_quality:.3f} (demo actions used for this report only)"
+            )
+        )
         writer.add_scalar(f"idm/heldout_random_{name}", held_quality, round_)
         if demo_quality is not None:
             writer.add_scalar(f"idm/demo_{name}", demo_quality, round_)
-        history.append({"round": round_, "idm_loss": idm_loss, "bc_loss": bc_loss, f"idm_heldout_{name}": held_quality,
-                        f"idm_demo_{name}": demo_quality})
+        history.append(
+            {
+                "round": round_,
+                "idm_loss": idm_loss,
+                "bc_loss": bc_loss,
+                f"idm_heldout_{name}": held_quality,
+                f"idm_demo_{name}": demo_quality,
+            }
+        )
         if round_ < args.iterations:  # BCO(alpha): more interaction with the cloned policy
+
             def cloned(obs):
                 with torch.no_grad():
                     if atari:
                         return int(policy_net(torch.as_tensor(obs[None], device=device)).argmax())
-                    mean = policy_net(torch.as_tensor((obs[None] - domain.obs_mean) / domain.obs_std, dtype=torch.float32)).chunk(2, -1)[0]
+                    mean = policy_net(
+                        torch.as_tensor((obs[None] - domain.obs_mean) / domain.obs_std, dtype=torch.float32)
+                    ).chunk(2, -1)[0]
                     return np.clip(mean.numpy()[0], env.action_space.low, env.action_space.high)
 
             extra = collect(env, cloned, int(args.alpha * args.pre_steps), args.seed + round_ + 1, atari)
@@ -544,25 +647,44 @@ def run(args):
             idm_rows = np.concatenate([idm_rows, offset + np.arange(len(extra.now))])
     env.close()
 
-    policy_metrics = evaluate(policy_net, args.env, atari, domain, episodes, args.seed * 1000 + 17)
-    save_atomic(os.path.join(run_dir, "policy.pt"), lambda p: torch.save(
-        {"env": args.env, "policy": policy_net.state_dict(), "idm": idm.state_dict(),
-         "obs_mean": None if atari else domain.obs_mean, "obs_std": None if atari else domain.obs_std}, p))
+    policy_metrics = evaluate_policy(policy_net, args.env, atari, domain, episodes, args.seed * 1000 + EVAL_SEED_OFFSET)
+    # obs_rms: the MuJoCo policy's input normalisation, (obs - mean) / std with the random-interaction statistics
+    obs_rms = None if atari else {"mean": domain.obs_mean, "std": domain.obs_std}
+    save_atomic(
+        os.path.join(run_dir, "policy.pt"),
+        lambda p: torch.save(
+            {"env": args.env, "agent": policy_net.state_dict(), "obs_rms": obs_rms, "idm": idm.state_dict()}, p
+        ),
+    )
     if atari:
-        print(f"policy: score {policy_metrics['mean_return']:.1f} +- {policy_metrics['std_return']:.1f} over {episodes} "
-              f"games, best {policy_metrics['best_episode']:g} (best demo {demo_info['return']:g})")
+        print(
+            f"policy: score {policy_metrics['mean_return']:.1f} +- {policy_metrics['std_return']:.1f} over {episodes} "
+            f"games, best {policy_metrics['best_episode']:g} (best demo {demo_info['return']:g})"
+        )
     else:
-        print(f"policy: distance {policy_metrics['mean_distance']:.2f} +- {policy_metrics['std_distance']:.2f}, return "
-              f"{policy_metrics['mean_return']:.1f} (cloned demo: distance {demo_info['distance']:.2f})")
+        print(
+            f"policy: distance {policy_metrics['mean_distance']:.2f} +- {policy_metrics['std_distance']:.2f}, return "
+            f"{policy_metrics['mean_return']:.1f} (cloned demo: distance {demo_info['distance']:.2f})"
+        )
     writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], 0)
     demos_summary = {"best_return": demo_info["return"]}
     demos_summary.update({"mean_return": demo_info["mean_return"]} if atari else {"best_distance": demo_info["distance"]})
     results = {
-        "env": args.env, "algo": "bco", "seed": args.seed, "stage": None if atari else args.stage,
-        "num_demos": demo_info["num_demos"], "demo_transitions": int(len(demo.now)), "demos": demos_summary,
-        "alpha": args.alpha, "iterations": args.iterations, "inverse_model": history, "policy": policy_metrics,
+        "env": args.env,
+        "algo": "bco",
+        "seed": args.seed,
+        "stage": None if atari else args.stage,
+        "num_demos": demo_info["num_demos"],
+        "demo_transitions": int(len(demo.now)),
+        "demos": demos_summary,
+        "alpha": args.alpha,
+        "iterations": args.iterations,
+        "inverse_model": history,
+        "policy": policy_metrics,
         "total_timesteps": int(args.pre_steps + args.iterations * int(args.alpha * args.pre_steps)),
-        "wall_time_s": time.time() - t0, "command": command, "args": vars(args),
+        "wall_time_s": time.time() - t0,
+        "command": command,
+        "args": vars(args),
     }
     save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))
     writer.close()

@@ -1,5 +1,6 @@
-"""T-REX on Atari (Brown et al. 2019, §5.2, App. E-F), one file: ranked demos -> snippet pairs with the
-progress prior -> reward net on masked frame stacks -> PPO on sigmoid(r_hat) -> evaluation.
+"""T-REX on Atari (Brown et al. 2019, §5.2; App. D "Atari reward learning details"; App. G attention maps), one
+file: ranked demos -> snippet pairs with the progress prior -> reward net on masked frame stacks -> PPO on
+sigmoid(r_hat) -> evaluation.
 
     python trex_atari.py --env BreakoutNoFrameskip-v4
 
@@ -7,6 +8,7 @@ progress prior -> reward net on masked frame stacks -> PPO on sigmoid(r_hat) -> 
 counts agent steps. Demo files come from gen_demos_ppo.py (replay form: actions and reset seeds, frames
 regenerated on load) or hold the frames themselves (your own recordings); both forms are in the README.
 """
+
 import csv
 import hashlib
 import json
@@ -17,8 +19,8 @@ import time
 from dataclasses import dataclass
 from typing import Annotated, Optional
 
-# The frame resize is two small matmuls per step; OpenBLAS threads waking for each made env steps
-# 20x slower on a busy 2-core machine. Set before numpy loads.
+# The frame resize is two small matmuls per step; OpenBLAS threads waking for each made env steps up to
+# 20x slower when other jobs share the cores. Set before numpy loads.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import ale_py
@@ -38,39 +40,56 @@ from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
 gym.register_envs(ale_py)
 
-# SPEC §3: rows zeroed in all 4 frames (after /255) so that r_hat cannot read the score or the lives
-MASKS = {"Breakout": (10, 0), "Pong": (10, 0), "SpaceInvaders": (10, 0), "MontezumaRevenge": (10, 0),
-         "BeamRider": (16, 11), "Enduro": (0, 14), "Hero": (0, 30), "Qbert": (12, 0), "Seaquest": (12, 16),
-         "MsPacman": (0, 15), "VideoPinball": (15, 0)}
+EVAL_SEED_OFFSET = 17  # evaluation env seeds: seed * 1000 + EVAL_SEED_OFFSET + episode, apart from training seeds
+# (top, bottom) rows zeroed in all 4 frames (after /255), the authors' per-game masks: paper App. D masks the score
+# and the lives left in every game, and also Beam Rider's sector and enemies left, the bottom of Enduro's dashboard
+# (the car's position in the race), Seaquest's divers and oxygen, Hero's power and inventory
+MASKS = {
+    "Breakout": (10, 0),
+    "Pong": (10, 0),
+    "SpaceInvaders": (10, 0),
+    "MontezumaRevenge": (10, 0),
+    "BeamRider": (16, 11),
+    "Enduro": (0, 14),
+    "Hero": (0, 30),
+    "Qbert": (12, 0),
+    "Seaquest": (12, 16),
+    "MsPacman": (0, 15),
+    "VideoPinball": (15, 0),
+}
 FRAME_KEYS = ("frames", "episode_ptr", "episode_return", "episode_name")
 REPLAY_KEYS = ("actions", "episode_ptr", "episode_seed", "episode_return", "episode_name")
+
+
+def shipped_demos(env_id):
+    """The demo file shipped for env_id: demos/<env>.npz beside this script."""
+    return os.path.join(os.path.dirname(os.path.abspath(__file__)), "demos", f"{env_id}.npz")
 
 
 @dataclass
 class Args:
     env: Annotated[str, tyro.conf.arg(aliases=["--env-id"])] = "BreakoutNoFrameskip-v4"
     """Atari id, <Game>NoFrameskip-v4"""
-    demos: Optional[str] = None
-    """demo file (gen_demos_ppo.py replay form, or a frames file); None: the shipped demos/<env>.npz"""
+    demos: str = shipped_demos("BreakoutNoFrameskip-v4")
+    """demo file (gen_demos_ppo.py replay form, or a frames file); the shipped demos/<env>.npz unless given"""
     preferences: Optional[str] = None
-    """CSV of pairwise labels (A,B,label,...; SPEC §4) on demo names; None: rank the demos by true return"""
+    """CSV of pairwise labels on demo names (A,B,label[,scoreA,scoreB]; label 1: B preferred); None: rank by true return"""
     seed: int = 1
     """seed of pair sampling, the reward net, PPO and evaluation"""
 
-    # reward learning (paper §5.2, App. E; SPEC §3)
-    num_pairs: Optional[int] = None
-    """training snippet pairs; None: 6,000 (Enduro mode 2,000)"""
+    # reward learning (paper §5.2 "Experimental Setup", App. D)
+    num_pairs: int = 6000
+    """training snippet pairs (6,000; 2,000 in Enduro mode)"""
     num_val_pairs: int = 500
-    """held-out validation pairs, drawn like the training pairs"""
+    """held-out validation pairs, drawn like the training pairs (their accuracy is reported)"""
     min_snippet_len: int = 50
     """shortest snippet, in frame stacks before keeping every 2nd"""
     max_snippet_len: int = 100
     """snippet length L ~ U{min..max-1}; every 2nd stack is kept (25-50 stacks)"""
-    enduro_mode: Optional[bool] = None
-    """pairs of whole trajectories, cropped 0-5 stacks and down-sampled by a shared stride 3-6 (App. E);
-    None: on for Enduro only"""
-    reward_steps: Optional[int] = None
-    """Adam steps; None: 30,000 = 5 epochs over 6,000 pairs (Enduro mode 10,000)"""
+    enduro_mode: bool = False
+    """pairs of whole trajectories, cropped 0-5 stacks, down-sampled by a shared stride 3-6 (App. D); on for Enduro only"""
+    reward_steps: int = 30_000
+    """Adam steps (30,000 = 5 epochs over 6,000 pairs; 10,000 in Enduro mode)"""
     reward_batch_size: int = 1
     """snippet pairs per Adam step (the authors' code: 1)"""
     reward_lr: float = 5e-5
@@ -78,11 +97,12 @@ class Args:
     reward_only: bool = False
     """stop after reward learning and its evaluation"""
     reward_model: Optional[str] = None
-    """reuse a reward net and skip reward learning: a run's reward_model.pt or the authors' .params file"""
+    """reuse a reward net and skip reward learning: a run's reward_model.pt or the authors' .params file; None: learn one"""
     attention_maps: bool = True
-    """App. F occlusion maps of the max- and min-reward demo observations (a few CPU seconds)"""
+    """App. G occlusion maps of the max- and min-reward demo observations (a few CPU seconds)"""
 
-    # PPO on sigmoid(r_hat) (SPEC §3: Baselines / CleanRL ppo_atari defaults)
+    # PPO on sigmoid(r_hat): the authors' Baselines ppo2 Atari settings (paper App. D: Baselines defaults, 9 workers),
+    # which are CleanRL ppo_atari's but for 9 envs, 50M steps and a clip range annealed to 0
     total_timesteps: int = 50_000_000
     """PPO agent steps (the paper's "50M"; 4 frames each)"""
     num_envs: int = 9
@@ -120,8 +140,44 @@ class Args:
     """use the GPU when there is one"""
 
 
+def env_from_argv(argv, default):
+    """The --env (or --env-id) value on the command line, read before tyro parses the rest."""
+    for i, arg in enumerate(argv):
+        if arg in ("--env", "--env-id") and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(("--env=", "--env-id=")):
+            return arg.split("=", 1)[1]
+    return default
+
+
+def env_defaults(env_id, enduro_mode=None):
+    """The Args defaults that depend on the env: its shipped demo file, and Enduro mode (on for Enduro only,
+    unless enduro_mode says) with its pair and step counts (paper §5.2 and App. D: 6,000 pairs, 30,000 steps;
+    Enduro 2,000 pairs, 10,000 steps)."""
+    enduro = game_of(env_id) == "Enduro" if enduro_mode is None else enduro_mode
+    return {
+        "demos": shipped_demos(env_id),
+        "enduro_mode": enduro,
+        "num_pairs": 2000 if enduro else 6000,
+        "reward_steps": 10_000 if enduro else 30_000,
+    }
+
+
+def enduro_mode_from_argv(argv):
+    """--enduro-mode (True) or --no-enduro-mode (False) on the command line, the last one wins; None if neither."""
+    flags = [a.replace("_", "-") for a in argv if a.replace("_", "-") in ("--enduro-mode", "--no-enduro-mode")]
+    return flags[-1] == "--enduro-mode" if flags else None
+
+
+def parse_args(argv=None):
+    """Args from the command line, the env-dependent defaults filled in first so that --help shows them."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    env_id = env_from_argv(argv, Args.env)
+    return tyro.cli(Args, args=argv, default=Args(env=env_id, **env_defaults(env_id, enduro_mode_from_argv(argv))))
+
+
 class UserError(Exception):
-    """Bad input: reported as one line, non-zero exit."""
+    """Bad input: reported as one line, exit status 1."""
 
 
 def save_atomic(path, save_fn):
@@ -135,7 +191,7 @@ def game_of(env_id):
     return env_id.split("NoFrameskip")[0]
 
 
-# ---- Env stack (SPEC §3, the authors' Baselines wrappers) ----
+# ---- Env stack (the Baselines wrappers of the authors' code) ----
 class NoopReset(gym.Wrapper):
     """Up to 30 no-ops after reset, drawn from the env's seeded RNG (so a reset seed fixes them)."""
 
@@ -244,6 +300,7 @@ def make_env(env_id, training):
     """NoopReset(30) -> MaxAndSkip(4) -> [EpisodicLife, RL training only] -> FireReset -> gray 84x84 ->
     stack of 4, oldest first. No reward clipping: the true score is recorded, and T-REX's PPO never
     sees the true reward."""
+
     def thunk():
         env = gym.make(env_id)  # NoFrameskip-v4: frameskip 1, no sticky actions
         env = MaxAndSkip(NoopReset(env))
@@ -256,10 +313,12 @@ def make_env(env_id, training):
     return thunk
 
 
-# ---- Demonstrations (paper §5.2: 12 PPO checkpoints, one episode each; App. E) ----
+# ---- Demonstrations (paper §5.2 "Demonstrations": 12 PPO checkpoints, one full episode each) ----
 @dataclass
 class Demo:
-    """One full-game episode, kept with its score and name (SPEC §8)."""
+    """One full-game episode, kept together with its score and name, so that a ranking can never pair one
+    trajectory with another's return."""
+
     name: str  # checkpoint name, e.g. "00050"; what a preferences CSV refers to
     true_return: float
     frames: np.ndarray  # (T+1, 84, 84) uint8, the newest frame of each observation o_0..o_T
@@ -298,27 +357,34 @@ def load_demos(path, env_id):
             data = {k: f[k] for k in f.files}
         meta = json.loads(str(data["meta"])) if "meta" in data else {}
     except Exception as e:
-        raise UserError(f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a demo "
-                        f"file; {make}") from None
+        raise UserError(
+            f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a demo file; {make}"
+        ) from None
     required = FRAME_KEYS if "frames" in data else REPLAY_KEYS
     missing = [k for k in required if k not in data]
     if missing:
         raise UserError(f"'{path}' is not an Atari demo file (missing {', '.join(missing)}); {make}")
     if meta.get("env_id") != env_id:
-        raise UserError(f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
-                        f"{meta.get('env_id')} or a demo file for {env_id}")
+        raise UserError(
+            f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
+            f"{meta.get('env_id')} or a demo file for {env_id}"
+        )
     if "frames" in data:
         frames, ptr = data["frames"], data["episode_ptr"]
         if frames.dtype != np.uint8 or frames.shape[1:] != (84, 84):
-            raise UserError(f"'{path}': frames must be uint8 (N, 84, 84) preprocessed frames, got {frames.dtype} "
-                            f"{frames.shape}")
+            raise UserError(
+                f"'{path}': frames must be uint8 (N, 84, 84) preprocessed frames, got {frames.dtype} {frames.shape}"
+            )
     else:
         frames, ptr = cached_replay(data, meta, env_id, path)
     extrapolation = data.get("episode_extrapolation", np.zeros(len(ptr) - 1, bool))
-    demos = [Demo(str(name), float(ret), frames[ptr[i]:ptr[i + 1]], bool(extrapolation[i]))
-             for i, (name, ret) in enumerate(zip(data["episode_name"], data["episode_return"]))]
-    return sorted([d for d in demos if not d.extrapolation], key=lambda d: d.true_return) + \
-        sorted([d for d in demos if d.extrapolation], key=lambda d: d.true_return)
+    demos = [
+        Demo(str(name), float(ret), frames[ptr[i] : ptr[i + 1]], bool(extrapolation[i]))
+        for i, (name, ret) in enumerate(zip(data["episode_name"], data["episode_return"]))
+    ]
+    return sorted([d for d in demos if not d.extrapolation], key=lambda d: d.true_return) + sorted(
+        [d for d in demos if d.extrapolation], key=lambda d: d.true_return
+    )
 
 
 def cached_replay(data, meta, env_id, path):
@@ -349,25 +415,28 @@ def replay_all(data, meta, env_id, path):
     ptr, chunks, frame_ptr = data["episode_ptr"], [], [0]
     print(f"replaying {len(ptr) - 1} episodes of {path} (cached afterwards) ...", flush=True)
     for i in range(len(ptr) - 1):
-        frames, score = replay_episode(env_id, data["episode_seed"][i], data["actions"][ptr[i]:ptr[i + 1]])
+        frames, score = replay_episode(env_id, data["episode_seed"][i], data["actions"][ptr[i] : ptr[i + 1]])
         if score != data["episode_return"][i] or len(frames) != ptr[i + 1] - ptr[i] + 1:
             made_with = meta.get("versions", {}).get("ale_py", "?")
-            raise UserError(f"replay of episode {data['episode_name'][i]} in '{path}' gave score {score:g}, the file "
-                            f"says {data['episode_return'][i]:g} (made with ale-py {made_with}, this is ale-py "
-                            f"{ale_py.__version__}); regenerate it with gen_demos_ppo.py or use a frames file")
+            raise UserError(
+                f"replay of episode {data['episode_name'][i]} in '{path}' gave score {score:g}, the file "
+                f"says {data['episode_return'][i]:g} (made with ale-py {made_with}, this is ale-py "
+                f"{ale_py.__version__}); regenerate it with gen_demos_ppo.py or use a frames file"
+            )
         chunks.append(frames)
         frame_ptr.append(frame_ptr[-1] + len(frames))
     return np.concatenate(chunks), np.asarray(frame_ptr, np.int64)
 
 
 def read_preferences(path, demos):
-    """SPEC §4 CSV: columns A,B,label[,scoreA,scoreB]; A, B name demos; label 1 = B preferred, 0 = A.
+    """CSV of pairwise labels, the form of the authors' human_rankings.csv (paper App. F, "Human rankings"):
+    columns A,B,label[,scoreA,scoreB]; A, B name demos; label 1 = B preferred, 0 = A. A UTF-8 BOM is accepted.
     Returns a list of (worse, better) demo indices."""
     index = {d.name: i for i, d in enumerate(demos) if not d.extrapolation}
     if not os.path.exists(path):
         raise UserError(f"preferences file '{path}' not found")
     pairs = []
-    with open(path, newline="") as f:
+    with open(path, newline="", encoding="utf-8-sig") as f:  # utf-8-sig: spreadsheet programs write a BOM
         rows = list(csv.reader(f))
     if not rows or [c.strip() for c in rows[0][:3]] != ["A", "B", "label"]:
         raise UserError(f"'{path}' line 1: expected a header starting A,B,label")
@@ -379,15 +448,16 @@ def read_preferences(path, demos):
         a, b = row[0].strip(), row[1].strip()
         for name in (a, b):
             if name not in index:
-                raise UserError(f"'{path}' line {line}: demo '{name}' is not in the demo file (its demos: "
-                                f"{', '.join(sorted(index))})")
+                raise UserError(
+                    f"'{path}' line {line}: demo '{name}' is not in the demo file (its demos: {', '.join(sorted(index))})"
+                )
         pairs.append((index[a], index[b]) if row[2].strip() == "1" else (index[b], index[a]))
     if not pairs:
         raise UserError(f"'{path}' holds no labelled pairs")
     return pairs
 
 
-# ---- Snippet pairs (paper §5.2 and App. E: progress prior; Enduro: whole down-sampled trajectories) ----
+# ---- Snippet pairs (paper §5.2: progress prior; App. D: Enduro's whole down-sampled trajectories) ----
 # A snippet is an index range into one demo's frames: (demo, start, count, stride); stacks never copied.
 def ranked_pairs_by_score(demos):
     """Every (worse, better) pair of demos with different true scores (ties give no label)."""
@@ -419,7 +489,7 @@ def sample_pairs(lengths, ranked_pairs, num_pairs, args, enduro, rng):
     return a, b, labels
 
 
-# ---- Reward net (paper App. E; layer names as the authors', so their .params load strictly) ----
+# ---- Reward net (paper §5.2 "Experimental Setup"; layer names as the authors', so their .params load strictly) ----
 class RewardNet(nn.Module):
     def __init__(self):
         super().__init__()
@@ -438,12 +508,12 @@ class RewardNet(nn.Module):
 
 
 def preprocess(stacks, mask, device):
-    """uint8 stacks (N, 4, 84, 84) -> float in [0, 1] with the score/lives rows zeroed (SPEC §3)."""
+    """uint8 stacks (N, 4, 84, 84) -> float in [0, 1] with the score/lives rows zeroed (paper §5.2, App. D)."""
     x = torch.as_tensor(stacks, device=device).float() / 255.0
     top, bottom = mask
     x[:, :, :top] = 0.0
     if bottom:
-        x[:, :, 84 - bottom:] = 0.0
+        x[:, :, 84 - bottom :] = 0.0
     return x
 
 
@@ -468,17 +538,17 @@ def pair_accuracy(net, demos_frames, pairs, mask, device, chunk=16):
     correct = []
     with torch.no_grad():
         for s in range(0, len(labels), chunk):
-            returns = snippet_returns(net, demos_frames, np.concatenate([a[s:s + chunk], b[s:s + chunk]]), mask, device)
-            n = len(labels[s:s + chunk])
-            correct.append(((returns[n:] > returns[:n]).long().cpu().numpy() == labels[s:s + chunk]))
+            returns = snippet_returns(net, demos_frames, np.concatenate([a[s : s + chunk], b[s : s + chunk]]), mask, device)
+            n = len(labels[s : s + chunk])
+            correct.append(((returns[n:] > returns[:n]).long().cpu().numpy() == labels[s : s + chunk]))
     return float(np.concatenate(correct).mean())
 
 
-def learn_reward(train_demos, ranked_pairs, args, mask, enduro, device, writer):
+def learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, device, writer):
+    """Train a reward net on args.num_pairs snippet pairs; returns it and its accuracy on the held-out val_pairs."""
     frames = [d.frames for d in train_demos]
     lengths = np.array([len(f) for f in frames])
     train = sample_pairs(lengths, ranked_pairs, args.num_pairs, args, enduro, np.random.default_rng([args.seed, 1]))
-    val = sample_pairs(lengths, ranked_pairs, args.num_val_pairs, args, enduro, np.random.default_rng([args.seed, 2]))
     net = RewardNet().to(device)
     optimizer = optim.Adam(net.parameters(), lr=args.reward_lr)
     order, rng = np.array([], np.int64), np.random.default_rng([args.seed, 3])
@@ -486,9 +556,9 @@ def learn_reward(train_demos, ranked_pairs, args, mask, enduro, device, writer):
     for step in range(1, args.reward_steps + 1):
         if len(order) < args.reward_batch_size:  # epochs over the pairs, reshuffled each time
             order = np.concatenate([order, rng.permutation(args.num_pairs)])
-        batch, order = order[:args.reward_batch_size], order[args.reward_batch_size:]
+        batch, order = order[: args.reward_batch_size], order[args.reward_batch_size :]
         returns = snippet_returns(net, frames, np.concatenate([train[0][batch], train[1][batch]]), mask, device)
-        returns_a, returns_b = returns[:len(batch)], returns[len(batch):]
+        returns_a, returns_b = returns[: len(batch)], returns[len(batch) :]
         labels = torch.as_tensor(train[2][batch], device=device)
         loss = trex_loss(returns_a, returns_b, labels)
         optimizer.zero_grad()
@@ -500,12 +570,15 @@ def learn_reward(train_demos, ranked_pairs, args, mask, enduro, device, writer):
             n = step % 1000 or 1000
             writer.add_scalar("losses/reward_loss", running_loss / n, step)
             writer.add_scalar("reward/train_accuracy", running_acc / n, step)
-            print(f"reward step {step:6d}/{args.reward_steps} loss {running_loss / n:.4f} train acc {running_acc / n:.3f} "
-                  f"({time.time() - t0:.0f} s)", flush=True)
+            print(
+                f"reward step {step:6d}/{args.reward_steps} loss {running_loss / n:.4f} train acc {running_acc / n:.3f} "
+                f"({time.time() - t0:.0f} s)",
+                flush=True,
+            )
             running_loss, running_acc = 0.0, 0.0
-    val_accuracy = pair_accuracy(net, frames, val, mask, device)
+    val_accuracy = pair_accuracy(net, frames, val_pairs, mask, device)
     writer.add_scalar("reward/val_accuracy", val_accuracy, args.reward_steps)
-    return net, val_accuracy, val
+    return net, val_accuracy
 
 
 def save_reward_model(path, net, env_id):
@@ -526,12 +599,14 @@ def load_reward_model(path, env_id, device):
     except UserError:
         raise
     except Exception as e:
-        raise UserError(f"cannot load reward model '{path}' ({type(e).__name__}); it must be a trex_atari.py "
-                        f"reward_model.pt or a state_dict with layers conv1..conv4, fc1, fc2") from None
+        raise UserError(
+            f"cannot load reward model '{path}' ({type(e).__name__}); it must be a trex_atari.py "
+            f"reward_model.pt or a state_dict with layers conv1..conv4, fc1, fc2"
+        ) from None
     return net.to(device)
 
 
-# ---- Reward evaluation (paper §5.2, Fig. 4; App. F attention maps) ----
+# ---- Reward evaluation (paper §5.2 "Reward Extrapolation", Fig. 4; App. G attention maps) ----
 def spearman(x, y):
     def ranks(v):
         order = np.argsort(v, kind="stable")
@@ -551,12 +626,16 @@ def pearson(x, y):
 def per_state_rewards(net, frames, mask, device, batch=512):
     """r_hat of every observation o_0..o_T of one episode."""
     with torch.no_grad():
-        return np.concatenate([net(preprocess(frames[stack_indices(np.arange(s, min(s + batch, len(frames))))],
-                                              mask, device)).cpu().numpy() for s in range(0, len(frames), batch)])
+        return np.concatenate(
+            [
+                net(preprocess(frames[stack_indices(np.arange(s, min(s + batch, len(frames))))], mask, device)).cpu().numpy()
+                for s in range(0, len(frames), batch)
+            ]
+        )
 
 
 def attention_map(net, stack, mask, device):
-    """App. F: slide a 3x3 zero occluder (stride 1) over each of the 4 frames; accumulate per pixel the
+    """App. G: slide a 3x3 zero occluder (stride 1) over each of the 4 frames; accumulate per pixel the
     change |sigmoid(r_hat(occluded)) - sigmoid(r_hat(stack))|. Returns (4, 84, 84)."""
     x = preprocess(stack[None], mask, device)[0]
     heat = torch.zeros(4, 84, 84)
@@ -564,13 +643,13 @@ def attention_map(net, stack, mask, device):
     with torch.no_grad():
         base = torch.sigmoid(net(x[None]))[0]
         for s in range(0, len(positions), 1024):
-            chunk = positions[s:s + 1024]
+            chunk = positions[s : s + 1024]
             occluded = x.repeat(len(chunk), 1, 1, 1)
             for n, (f, i, j) in enumerate(chunk):
-                occluded[n, f, i:i + 3, j:j + 3] = 0.0
+                occluded[n, f, i : i + 3, j : j + 3] = 0.0
             delta = (torch.sigmoid(net(occluded)) - base).abs().cpu()
             for n, (f, i, j) in enumerate(chunk):
-                heat[f, i:i + 3, j:j + 3] += delta[n]
+                heat[f, i : i + 3, j : j + 3] += delta[n]
     return heat.numpy()
 
 
@@ -588,18 +667,32 @@ def evaluate_reward(net, demos, val_accuracy, mask, device, run_dir, writer, env
     held = ~demo_mask
     metrics = {"val_accuracy": val_accuracy}
     for suffix, values in (("", pred), ("_per_state", per_state)):
-        metrics.update({
-            f"pearson_all{suffix}": pearson(true, values), f"spearman_all{suffix}": spearman(true, values),
-            f"pearson_demos{suffix}": pearson(true[demo_mask], values[demo_mask]),
-            f"spearman_demos{suffix}": spearman(true[demo_mask], values[demo_mask]),
-            f"pearson_heldout{suffix}": pearson(true[held], values[held]) if held.sum() > 1 else None,
-            f"spearman_heldout{suffix}": spearman(true[held], values[held]) if held.sum() > 1 else None})
-    metrics["trajectories"] = [{"name": d.name, "true_return": d.true_return, "predicted_return": float(p),
-                                "mean_predicted_reward": float(m), "length": len(d.frames), "demo": not d.extrapolation}
-                               for d, p, m in zip(demos, pred, per_state)]
+        metrics.update(
+            {
+                f"pearson_all{suffix}": pearson(true, values),
+                f"spearman_all{suffix}": spearman(true, values),
+                f"pearson_demos{suffix}": pearson(true[demo_mask], values[demo_mask]),
+                f"spearman_demos{suffix}": spearman(true[demo_mask], values[demo_mask]),
+                f"pearson_heldout{suffix}": pearson(true[held], values[held]) if held.sum() > 1 else None,
+                f"spearman_heldout{suffix}": spearman(true[held], values[held]) if held.sum() > 1 else None,
+            }
+        )
+    metrics["trajectories"] = [
+        {
+            "name": d.name,
+            "true_return": d.true_return,
+            "predicted_return": float(p),
+            "mean_predicted_reward": float(m),
+            "length": len(d.frames),
+            "demo": not d.extrapolation,
+        }
+        for d, p, m in zip(demos, pred, per_state)
+    ]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
-    for ax, values, suffix, label in ((axes[0], pred, "", "predicted return (rescaled)"),
-                                      (axes[1], per_state, "_per_state", "mean r_hat per state (rescaled)")):
+    for ax, values, suffix, label in (
+        (axes[0], pred, "", "predicted return (rescaled)"),
+        (axes[1], per_state, "_per_state", "mean r_hat per state (rescaled)"),
+    ):
         scaled = (values - values.min()) / (values.max() - values.min() + 1e-12) * (true.max() - true.min()) + true.min()
         ax.plot([true.min(), true.max()], [true.min(), true.max()], "k--", lw=1, label="perfect")
         ax.scatter(true[held], scaled[held], c="tab:blue", s=22, label="extrapolation set (held out)")
@@ -607,8 +700,11 @@ def evaluate_reward(net, demos, val_accuracy, mask, device, run_dir, writer, env
         ax.set_xlabel("ground-truth return")
         ax.set_ylabel(label)
         rho = metrics[f"spearman_heldout{suffix}"]
-        ax.set_title(f"{game_of(env_id)}: Spearman {metrics[f'spearman_all{suffix}']:.2f}, held out "
-                     f"{float('nan') if rho is None else rho:.2f}", fontsize=10)
+        ax.set_title(
+            f"{game_of(env_id)}: Spearman {metrics[f'spearman_all{suffix}']:.2f}, held out "
+            f"{float('nan') if rho is None else rho:.2f}",
+            fontsize=10,
+        )
         ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     save_atomic(os.path.join(run_dir, "extrapolation.png"), lambda p: fig.savefig(p, dpi=110, format="png"))
@@ -627,37 +723,49 @@ def evaluate_reward(net, demos, val_accuracy, mask, device, run_dir, writer, env
                 axes[row, f].imshow(stack[f], cmap="gray")
                 axes[row, f].imshow(heat[f], cmap="jet", alpha=0.5)
                 axes[row, f].axis("off")
-            axes[row, 0].set_title(f"{'max' if row == 0 else 'min'} r_hat {value:.2f} (demo {d.name}, t={t})",
-                                   fontsize=9, loc="left")
+            axes[row, 0].set_title(
+                f"{'max' if row == 0 else 'min'} r_hat {value:.2f} (demo {d.name}, t={t})", fontsize=9, loc="left"
+            )
         fig.tight_layout()
         save_atomic(os.path.join(run_dir, "attention.png"), lambda p: fig.savefig(p, dpi=100, format="png"))
         writer.add_figure("reward/attention", fig)
         plt.close(fig)
-    for key in ("val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout",
-                "spearman_all_per_state", "spearman_heldout_per_state"):
+    for key in (
+        "val_accuracy",
+        "pearson_all",
+        "spearman_all",
+        "pearson_heldout",
+        "spearman_heldout",
+        "spearman_all_per_state",
+        "spearman_heldout_per_state",
+    ):
         if metrics[key] is not None:
             writer.add_scalar(f"reward/{key}", metrics[key], 0)
     return metrics
 
 
-# ---- PPO on the learned reward sigmoid(r_hat(s_{t+1})) (paper §5.2 "Reinforcement learning") ----
+# ---- PPO on the learned reward sigmoid(r_hat(s_{t+1})) (paper §5.2 "Experimental Setup") ----
 def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
     torch.nn.init.orthogonal_(layer.weight, std)
     torch.nn.init.constant_(layer.bias, bias_const)
     return layer
 
 
-class Agent(nn.Module):
+class AtariAgent(nn.Module):
     """Nature-CNN trunk shared by a categorical policy and a value head; uint8 frames in."""
 
     def __init__(self, num_actions):
         super().__init__()
         self.network = nn.Sequential(
-            layer_init(nn.Conv2d(4, 32, 8, stride=4)), nn.ReLU(),
-            layer_init(nn.Conv2d(32, 64, 4, stride=2)), nn.ReLU(),
-            layer_init(nn.Conv2d(64, 64, 3, stride=1)), nn.ReLU(),
+            layer_init(nn.Conv2d(4, 32, 8, stride=4)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(32, 64, 4, stride=2)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(64, 64, 3, stride=1)),
+            nn.ReLU(),
             nn.Flatten(),
-            layer_init(nn.Linear(64 * 7 * 7, 512)), nn.ReLU(),
+            layer_init(nn.Linear(64 * 7 * 7, 512)),
+            nn.ReLU(),
         )
         self.actor = layer_init(nn.Linear(512, num_actions), std=0.01)
         self.critic = layer_init(nn.Linear(512, 1), std=1)
@@ -667,138 +775,219 @@ class Agent(nn.Module):
 
     def get_action_and_value(self, x, action=None):
         hidden = self.network(x / 255.0)
-        dist = torch.distributions.Categorical(logits=self.actor(hidden))
+        logits = self.actor(hidden)
+        probs = torch.distributions.Categorical(logits=logits)
         if action is None:
-            action = dist.sample()
-        return action, dist.log_prob(action), dist.entropy(), self.critic(hidden)
-
-
-def make_vector_env(env_id, num_envs):
-    # envs in subprocesses pay only with spare cores: on a busy 2-core machine AsyncVectorEnv was far slower
-    vector_env = gym.vector.AsyncVectorEnv if (os.cpu_count() or 1) > 4 else gym.vector.SyncVectorEnv
-    return vector_env([make_env(env_id, training=True) for _ in range(num_envs)],
-                      autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+            action = probs.sample()
+        return action, probs.log_prob(action), probs.entropy(), self.critic(hidden)
 
 
 def train_ppo(reward_net, mask, args, device, run_dir, writer):
-    """PPO with r_t = sigmoid(r_hat(masked s_{t+1})), batched over the envs. reward_net None: the true
-    reward, clipped to its sign as in Baselines (for the speed benchmark)."""
-    envs = make_vector_env(args.env, args.num_envs)
-    batch_size = args.num_envs * args.num_steps
-    minibatch_size = batch_size // args.num_minibatches
-    num_updates = args.total_timesteps // batch_size
-    agent = Agent(envs.single_action_space.n).to(device)
-    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    first_update, global_step = 1, 0
-    ckpt_path = os.path.join(run_dir, "ppo_checkpoint.pt")
-    if args.resume and os.path.exists(ckpt_path):
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        agent.load_state_dict(ckpt["agent"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        first_update, global_step = ckpt["update"] + 1, ckpt["global_step"]
-        torch.set_rng_state(ckpt["torch_rng"])
-        np.random.set_state(ckpt["numpy_rng"])
-        print(f"resumed PPO at update {first_update} (step {global_step:,})")
+    """CleanRL's ppo_atari loop, with the env reward replaced by r_t = sigmoid(r_hat(masked s_{t+1})) (paper §5.2).
+    Lines that T-REX changes say "T-REX:"; resume lines say "resume:"."""
+    batch_size = int(args.num_envs * args.num_steps)
+    minibatch_size = int(batch_size // args.num_minibatches)
+    num_iterations = args.total_timesteps // batch_size
 
-    obs_buf = torch.zeros((args.num_steps, args.num_envs, 4, 84, 84), dtype=torch.uint8, device=device)
-    act_buf = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
-    logp_buf, rew_buf, done_buf, val_buf = (torch.zeros((args.num_steps, args.num_envs), device=device) for _ in range(4))
-    # a resumed run starts fresh games: emulator state is not checkpointed
-    next_obs = torch.as_tensor(envs.reset(seed=args.seed + first_update)[0], device=device)
-    next_done = torch.zeros(args.num_envs, device=device)
+    # env setup
+    # SAME_STEP autoreset: the step that ends an episode returns the reset observation, and the final one in
+    # infos["final_obs"], as CleanRL's loop assumes (gymnasium 1.x's default, NEXT_STEP, adds a step that is no
+    # transition). Envs in subprocesses pay only when there are cores to spare.
+    vector_env = gym.vector.AsyncVectorEnv if (os.cpu_count() or 1) > 4 else gym.vector.SyncVectorEnv
+    envs = vector_env(
+        [make_env(args.env, training=True) for _ in range(args.num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    assert isinstance(envs.single_action_space, gym.spaces.Discrete), "only discrete action space is supported"
+
+    agent = AtariAgent(envs.single_action_space.n).to(device)
+    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    # resume: the agent, its optimizer and the RNGs from runs/<run_name>/checkpoint.pt
+    first_iteration, global_step = 1, 0
+    checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
+    if args.resume and os.path.exists(checkpoint_path):
+        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+        agent.load_state_dict(checkpoint["agent"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        first_iteration, global_step = checkpoint["iteration"] + 1, checkpoint["global_step"]
+        torch.set_rng_state(checkpoint["torch_rng"])
+        np.random.set_state(checkpoint["numpy_rng"])
+        print(f"resumed PPO at update {first_iteration} (step {global_step:,})")
+
+    # ALGO Logic: Storage setup
+    # uint8 frames: a quarter of CleanRL's float32 buffer, the same numbers (the agent divides by 255)
+    obs = torch.zeros((args.num_steps, args.num_envs) + envs.single_observation_space.shape, dtype=torch.uint8).to(device)
+    actions = torch.zeros((args.num_steps, args.num_envs) + envs.single_action_space.shape).to(device)
+    logprobs = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    values = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    # T-REX: each game's return under the learned reward, logged beside its true score
     learned_game_return, game_length = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64)
     recent_true, recent_learned = [], []
-    start_time = time.time()
 
-    for update in range(first_update, num_updates + 1):
-        frac = 1.0 - (update - 1.0) / num_updates
-        optimizer.param_groups[0]["lr"] = frac * args.learning_rate
-        for step in range(args.num_steps):
+    # TRY NOT TO MODIFY: start the game
+    start_time = time.time()
+    # resume: a resumed run starts fresh games (the emulator state is not checkpointed), seeded by its first iteration
+    next_obs, _ = envs.reset(seed=args.seed + first_iteration)
+    next_obs = torch.as_tensor(next_obs).to(device)  # uint8, see obs
+    next_done = torch.zeros(args.num_envs).to(device)
+
+    # CleanRL's switches stay at its defaults, the authors' Baselines PPO: anneal_lr, norm_adv, clip_vloss on, no target_kl
+    for iteration in range(first_iteration, num_iterations + 1):
+        # Annealing the rate
+        frac = 1.0 - (iteration - 1.0) / num_iterations
+        lrnow = frac * args.learning_rate
+        optimizer.param_groups[0]["lr"] = lrnow
+        clip_coef = frac * args.clip_coef  # T-REX: the authors' Baselines PPO anneals the clip range too (CleanRL: fixed)
+
+        for step in range(0, args.num_steps):
             global_step += args.num_envs
-            obs_buf[step], done_buf[step] = next_obs, next_done
+            obs[step] = next_obs
+            dones[step] = next_done
+
+            # ALGO LOGIC: action logic
             with torch.no_grad():
                 action, logprob, _, value = agent.get_action_and_value(next_obs)
-            val_buf[step], act_buf[step], logp_buf[step] = value.flatten(), action, logprob
-            obs, true_reward, terminated, truncated, infos = envs.step(action.cpu().numpy())
-            done = terminated | truncated
-            final = infos.get("final_info", {})
-            if reward_net is None:
-                reward = np.sign(true_reward)
-            else:
-                post_step = obs  # s_{t+1}: at an episode end the final observation, not the reset one
-                if done.any():
-                    post_step = obs.copy()
-                    post_step[done] = np.stack(infos["final_obs"][done])
-                with torch.no_grad():
-                    reward = torch.sigmoid(reward_net(preprocess(post_step, mask, device))).cpu().numpy()
-            rew_buf[step] = torch.as_tensor(reward, dtype=torch.float32, device=device)
-            next_obs = torch.as_tensor(obs, device=device)
-            next_done = torch.as_tensor(done, dtype=torch.float32, device=device)
-            learned_game_return += reward
+                values[step] = value.flatten()
+            actions[step] = action
+            logprobs[step] = logprob
+
+            # TRY NOT TO MODIFY: execute the game and log data.
+            next_obs, _, terminations, truncations, infos = envs.step(action.cpu().numpy())  # T-REX: env reward unused
+            next_done = np.logical_or(terminations, truncations)
+            # T-REX: r_t = sigmoid(r_hat(masked s_{t+1})); s_{t+1} of an episode that ended is its final observation
+            post_step = next_obs
+            if next_done.any():
+                post_step = next_obs.copy()
+                post_step[next_done] = np.stack(infos["final_obs"][next_done])
+            with torch.no_grad():
+                reward = torch.sigmoid(reward_net(preprocess(post_step, mask, device))).cpu().numpy()
+            rewards[step] = torch.tensor(reward).to(device).view(-1)
+            next_obs, next_done = torch.as_tensor(next_obs).to(device), torch.Tensor(next_done).to(device)  # uint8 obs
+
+            # EpisodicLife ends an episode at each lost life: a game's true score comes as final_info["game_return"]
+            # when the game really ends (gymnasium 1.x final_info: a dict of arrays, "_<key>" marks the envs)
+            learned_game_return += reward  # T-REX
             game_length += 1
-            for i in np.flatnonzero(final.get("_game_return", [])):
-                writer.add_scalar("charts/episodic_return", final["game_return"][i], global_step)
-                writer.add_scalar("charts/learned_episodic_return", learned_game_return[i], global_step)
+            final_info = infos.get("final_info", {})
+            for i in np.flatnonzero(final_info.get("_game_return", [])):
+                writer.add_scalar("charts/episodic_return", final_info["game_return"][i], global_step)
+                writer.add_scalar("charts/learned_episodic_return", learned_game_return[i], global_step)  # T-REX
                 writer.add_scalar("charts/episodic_length", game_length[i], global_step)
-                recent_true.append(final["game_return"][i])
+                recent_true.append(final_info["game_return"][i])
                 recent_learned.append(learned_game_return[i])
                 learned_game_return[i], game_length[i] = 0.0, 0
 
+        # bootstrap value if not done
         with torch.no_grad():
-            next_value = agent.get_value(next_obs).flatten()
-            advantages = torch.zeros_like(rew_buf)
+            next_value = agent.get_value(next_obs).reshape(1, -1)
+            advantages = torch.zeros_like(rewards).to(device)
             lastgaelam = 0
-            for t in reversed(range(args.num_steps)):  # a lost life ends the episode for GAE (Baselines)
-                next_nonterminal = 1.0 - (next_done if t == args.num_steps - 1 else done_buf[t + 1])
-                next_values = next_value if t == args.num_steps - 1 else val_buf[t + 1]
-                delta = rew_buf[t] + args.gamma * next_values * next_nonterminal - val_buf[t]
-                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * next_nonterminal * lastgaelam
-            returns = advantages + val_buf
+            for t in reversed(range(args.num_steps)):
+                if t == args.num_steps - 1:
+                    nextnonterminal = 1.0 - next_done
+                    nextvalues = next_value
+                else:
+                    nextnonterminal = 1.0 - dones[t + 1]
+                    nextvalues = values[t + 1]
+                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
+            returns = advantages + values
 
-        b_obs, b_act = obs_buf.reshape(-1, 4, 84, 84), act_buf.reshape(-1)
-        b_logp, b_adv, b_ret, b_val = logp_buf.reshape(-1), advantages.reshape(-1), returns.reshape(-1), val_buf.reshape(-1)
-        clip = frac * args.clip_coef
+        # flatten the batch
+        b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
+        b_logprobs = logprobs.reshape(-1)
+        b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
+        b_advantages = advantages.reshape(-1)
+        b_returns = returns.reshape(-1)
+        b_values = values.reshape(-1)
+
+        # Optimizing the policy and value network
         b_inds = np.arange(batch_size)
-        for _ in range(args.update_epochs):
+        clipfracs = []
+        for epoch in range(args.update_epochs):
             np.random.shuffle(b_inds)
             for start in range(0, batch_size, minibatch_size):
-                mb = b_inds[start:start + minibatch_size]
-                _, newlogp, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_act[mb])
-                logratio = newlogp - b_logp[mb]
+                end = start + minibatch_size
+                mb_inds = b_inds[start:end]
+
+                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb_inds], b_actions.long()[mb_inds])
+                logratio = newlogprob - b_logprobs[mb_inds]
                 ratio = logratio.exp()
+
                 with torch.no_grad():
+                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
+                    old_approx_kl = (-logratio).mean()
                     approx_kl = ((ratio - 1) - logratio).mean()
-                mb_adv = (b_adv[mb] - b_adv[mb].mean()) / (b_adv[mb].std() + 1e-8)
-                pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - clip, 1 + clip)).mean()
-                v_unclipped = (newvalue.flatten() - b_ret[mb]) ** 2
-                v_clipped = b_val[mb] + torch.clamp(newvalue.flatten() - b_val[mb], -clip, clip)
-                v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - b_ret[mb]) ** 2).mean()
+                    clipfracs += [((ratio - 1.0).abs() > clip_coef).float().mean().item()]  # T-REX: annealed clip
+
+                mb_advantages = b_advantages[mb_inds]
+                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+                # Policy loss
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)  # T-REX: annealed clip
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+
+                # Value loss
+                newvalue = newvalue.view(-1)
+                v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
+                v_clipped = b_values[mb_inds] + torch.clamp(
+                    newvalue - b_values[mb_inds],
+                    -clip_coef,  # T-REX: annealed clip
+                    clip_coef,
+                )
+                v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
+                v_loss_max = torch.max(v_loss_unclipped, v_loss_clipped)
+                v_loss = 0.5 * v_loss_max.mean()
+
                 entropy_loss = entropy.mean()
-                loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+
                 optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                 optimizer.step()
-        sps = int((global_step - (first_update - 1) * batch_size) / (time.time() - start_time))
+
+        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
         writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
         writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+        writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
         writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+        writer.add_scalar("losses/explained_variance", explained_var, global_step)
+        sps = int((global_step - (first_iteration - 1) * batch_size) / (time.time() - start_time))  # resume: this run's steps
         writer.add_scalar("charts/SPS", sps, global_step)
-        if recent_true:
-            print(f"PPO update {update:5d}/{num_updates} step {global_step:10,d} SPS {sps:5d} | last games: true "
-                  f"return {np.mean(recent_true):7.1f} learned {np.mean(recent_learned):8.1f}", flush=True)
+        if recent_true:  # T-REX: the true score of the games that ended beside their learned return
+            print(
+                f"PPO update {iteration:5d}/{num_iterations} step {global_step:10,d} SPS {sps:5d} | last games: true "
+                f"return {np.mean(recent_true):7.1f} learned {np.mean(recent_learned):8.1f}",
+                flush=True,
+            )
             recent_true, recent_learned = [], []
-        if update % args.save_every == 0 or update == num_updates:
-            state = {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "update": update,
-                     "global_step": global_step, "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
-            save_atomic(ckpt_path, lambda p: torch.save(state, p))
+        if iteration % args.save_every == 0 or iteration == num_iterations:  # resume: checkpoint
+            state = {
+                "agent": agent.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "iteration": iteration,
+                "global_step": global_step,
+                "torch_rng": torch.get_rng_state(),
+                "numpy_rng": np.random.get_state(),
+            }
+            save_atomic(checkpoint_path, lambda p: torch.save(state, p))
+
     envs.close()
     return agent, global_step
 
 
-# ---- Policy evaluation (paper §5.2: 30 stochastic full-game episodes, no episodic life) ----
+# ---- Policy evaluation (paper Table 1: 30 trials; here stochastic full games, no episodic life) ----
 def evaluate_policy(agent, env_id, episodes, seed, device):
     env = make_env(env_id, training=False)()
     generator = torch.Generator().manual_seed(seed)
@@ -809,17 +998,24 @@ def evaluate_policy(agent, env_id, episodes, seed, device):
         while not done:
             with torch.no_grad():
                 logits = agent.actor(agent.network(torch.as_tensor(obs[None], device=device) / 255.0)).cpu()
-            obs, reward, terminated, truncated, _ = env.step(int(torch.multinomial(logits.softmax(-1), 1, generator=generator)))
+            obs, reward, terminated, truncated, _ = env.step(
+                int(torch.multinomial(logits.softmax(-1), 1, generator=generator))
+            )
             score += reward
             done = terminated or truncated
         returns.append(score)
     env.close()
-    return {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
-            "best_episode": float(np.max(returns)), "returns": [float(r) for r in returns]}
+    return {
+        "episodes": episodes,
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "best_episode": float(np.max(returns)),
+        "returns": [float(r) for r in returns],
+    }
 
 
 def main():
-    args = tyro.cli(Args)
+    args = parse_args()
     try:
         run(args)
     except UserError as e:
@@ -832,86 +1028,108 @@ def run(args):
     if args.env not in gym.registry:
         raise UserError(f"unknown env '{args.env}'; use an Atari id such as BreakoutNoFrameskip-v4")
     if "ale_py" not in str(gym.spec(args.env).entry_point):
-        raise UserError(f"'{args.env}' is not an Atari env; trex_atari.py runs <Game>NoFrameskip-v4 ids "
-                        f"(trex_mujoco.py runs MuJoCo)")
+        raise UserError(
+            f"'{args.env}' is not an Atari env; trex_atari.py runs <Game>NoFrameskip-v4 ids (trex_mujoco.py runs MuJoCo)"
+        )
     game = game_of(args.env)
     if game not in MASKS:
-        print(f"warning: no score mask for {game} (SPEC §3 masks {', '.join(MASKS)}); the reward net sees the whole "
-              f"screen, score included", file=sys.stderr)
+        print(
+            f"warning: no score mask for {game} (masks exist for {', '.join(MASKS)}); the reward net sees the whole "
+            f"screen, score included",
+            file=sys.stderr,
+        )
     mask = MASKS.get(game, (0, 0))
-    enduro = game == "Enduro" if args.enduro_mode is None else args.enduro_mode
-    args.num_pairs = args.num_pairs or (2000 if enduro else 6000)
-    args.reward_steps = args.reward_steps or (10_000 if enduro else 30_000)
+    enduro = args.enduro_mode
     if args.min_snippet_len < 1 or args.max_snippet_len <= args.min_snippet_len:
         raise UserError("need 1 <= --min-snippet-len < --max-snippet-len")
+    if min(args.num_pairs, args.num_val_pairs, args.reward_steps, args.reward_batch_size) < 1:
+        raise UserError("--num-pairs, --num-val-pairs, --reward-steps and --reward-batch-size must be at least 1")
 
-    demo_path = args.demos or os.path.join(os.path.dirname(os.path.abspath(__file__)), "demos", f"{args.env}.npz")
-    demos = load_demos(demo_path, args.env)
+    demos = load_demos(args.demos, args.env)
     train_demos = [d for d in demos if not d.extrapolation]
     if len(train_demos) < 2:
-        raise UserError(f"need at least 2 demos, but '{demo_path}' holds {len(train_demos)}")
+        raise UserError(f"need at least 2 demos, but '{args.demos}' holds {len(train_demos)}")
     ranked_pairs = read_preferences(args.preferences, train_demos) if args.preferences else ranked_pairs_by_score(train_demos)
     if not ranked_pairs:
-        raise UserError(f"all demos in '{demo_path}' have the same score; nothing to rank")
+        raise UserError(f"all demos in '{args.demos}' have the same score; nothing to rank")
     ranking = "preferences" if args.preferences else "gt"
     run_name = args.run_name or f"{args.env}__trex__{ranking}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
     if args.resume and not os.path.isdir(run_dir):
         raise UserError(f"--resume: no run folder {run_dir}; pass the --run-name of the run to continue")
-    if not args.resume and os.path.exists(os.path.join(run_dir, "reward_model.pt")):
+    reward_path = os.path.join(run_dir, "reward_model.pt")
+    if not args.resume and os.path.exists(reward_path):
         raise UserError(f"{run_dir} already holds a run; pass --resume to continue it, or another --run-name")
-    os.makedirs(run_dir, exist_ok=True)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    reward_source = args.reward_model or (reward_path if args.resume and os.path.exists(reward_path) else None)
+    # a reward net to reuse is loaded (and so checked) before the run folder exists: a bad one leaves no folder behind
+    net = None if reward_source is None else load_reward_model(reward_source, args.env, device)
+    os.makedirs(run_dir, exist_ok=True)
     scores = np.array([d.true_return for d in train_demos])
-    print(f"{args.env}: {len(train_demos)} demos (scores {scores.min():g}..{scores.max():g}, mean {scores.mean():.1f}), "
-          f"{len(demos) - len(train_demos)} held-out episodes; ranking: {args.preferences or 'true score'}; "
-          f"{'Enduro mode, ' if enduro else ''}device {device}")
+    print(
+        f"{args.env}: {len(train_demos)} demos (scores {scores.min():g}..{scores.max():g}, mean {scores.mean():.1f}), "
+        f"{len(demos) - len(train_demos)} held-out episodes; ranking: {args.preferences or 'true score'}; "
+        f"{'Enduro mode, ' if enduro else ''}device {device}"
+    )
 
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    reward_path = os.path.join(run_dir, "reward_model.pt")
-    reward_source = args.reward_model or (reward_path if args.resume and os.path.exists(reward_path) else None)
-    if reward_source is None:
-        net, val_accuracy, _ = learn_reward(train_demos, ranked_pairs, args, mask, enduro, device, writer)
+    lengths = np.array([len(d.frames) for d in train_demos])
+    val_pairs = sample_pairs(lengths, ranked_pairs, args.num_val_pairs, args, enduro, np.random.default_rng([args.seed, 2]))
+    if net is None:
+        net, val_accuracy = learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, device, writer)
         save_reward_model(reward_path, net, args.env)
     else:
-        net = load_reward_model(reward_source, args.env, device)
         print(f"loaded reward net from {reward_source}")
-        lengths = np.array([len(d.frames) for d in train_demos])
-        val = sample_pairs(lengths, ranked_pairs, args.num_val_pairs, args, enduro, np.random.default_rng([args.seed, 2]))
-        val_accuracy = pair_accuracy(net, [d.frames for d in train_demos], val, mask, device)
+        val_accuracy = pair_accuracy(net, [d.frames for d in train_demos], val_pairs, mask, device)
         if reward_source != reward_path:
             save_reward_model(reward_path, net, args.env)
     net.eval()
-    reward_metrics = evaluate_reward(net, demos, val_accuracy, mask, device, run_dir, writer, args.env, ranking,
-                                     args.attention_maps)
+    reward_metrics = evaluate_reward(
+        net, demos, val_accuracy, mask, device, run_dir, writer, args.env, ranking, args.attention_maps
+    )
     rho = reward_metrics["spearman_heldout"]
     rho_state = reward_metrics["spearman_heldout_per_state"]
-    print(f"reward: val accuracy {val_accuracy:.3f} | Spearman of summed r_hat: all {reward_metrics['spearman_all']:.3f}, "
-          f"demos {reward_metrics['spearman_demos']:.3f}, held out {'n/a' if rho is None else f'{rho:.3f}'} | of mean "
-          f"r_hat per state: all {reward_metrics['spearman_all_per_state']:.3f}, demos "
-          f"{reward_metrics['spearman_demos_per_state']:.3f}, held out {'n/a' if rho_state is None else f'{rho_state:.3f}'}")
+    print(
+        f"reward: val accuracy {val_accuracy:.3f} | Spearman of summed r_hat: all {reward_metrics['spearman_all']:.3f}, "
+        f"demos {reward_metrics['spearman_demos']:.3f}, held out {'n/a' if rho is None else f'{rho:.3f}'} | of mean "
+        f"r_hat per state: all {reward_metrics['spearman_all_per_state']:.3f}, demos "
+        f"{reward_metrics['spearman_demos_per_state']:.3f}, held out {'n/a' if rho_state is None else f'{rho_state:.3f}'}"
+    )
 
     policy_metrics, total_steps = None, 0
     if not args.reward_only:
         for p in net.parameters():
             p.requires_grad_(False)
         agent, total_steps = train_ppo(net, mask, args, device, run_dir, writer)
-        save_atomic(os.path.join(run_dir, "policy.pt"), lambda p: torch.save({"env": args.env, "agent": agent.state_dict()}, p))
-        policy_metrics = evaluate_policy(agent, args.env, args.eval_episodes, args.seed * 1000 + 17, device)
+        policy = {"env": args.env, "agent": agent.state_dict(), "obs_rms": None}  # Atari: no observation normalisation
+        save_atomic(os.path.join(run_dir, "policy.pt"), lambda p: torch.save(policy, p))
+        policy_metrics = evaluate_policy(agent, args.env, args.eval_episodes, args.seed * 1000 + EVAL_SEED_OFFSET, device)
         writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
-        print(f"policy: score {policy_metrics['mean_return']:.1f} +- {policy_metrics['std_return']:.1f} over "
-              f"{args.eval_episodes} games, best {policy_metrics['best_episode']:g} (best demo {scores.max():g})")
+        print(
+            f"policy: score {policy_metrics['mean_return']:.1f} +- {policy_metrics['std_return']:.1f} over "
+            f"{args.eval_episodes} games, best {policy_metrics['best_episode']:g} (best demo {scores.max():g})"
+        )
 
     results = {
-        "env": args.env, "algo": "trex", "seed": args.seed, "num_demos": len(train_demos), "ranking": ranking,
-        "preferences": args.preferences, "enduro_mode": enduro, "mask": list(mask),
+        "env": args.env,
+        "algo": "trex",
+        "seed": args.seed,
+        "num_demos": len(train_demos),
+        "ranking": ranking,
+        "preferences": args.preferences,
+        "enduro_mode": enduro,
+        "mask": list(mask),
         "demos": {"best_return": float(scores.max()), "mean_return": float(scores.mean())},
-        "reward": reward_metrics, "policy": policy_metrics,
-        "total_timesteps": total_steps, "wall_time_s": time.time() - t0, "command": command, "args": vars(args),
+        "reward": reward_metrics,
+        "policy": policy_metrics,
+        "total_timesteps": total_steps,
+        "wall_time_s": time.time() - t0,
+        "command": command,
+        "args": vars(args),
     }
     save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))
     writer.close()

@@ -5,12 +5,12 @@ Bradley-Terry loss (eq. 3) -> PPO on the learned reward -> the policy's forward 
 
     python trex_mujoco.py --env HalfCheetah-v5 --stage 1
 
-Every number follows SPEC.md §2, "Use" column. Where it differs from the authors' released code:
-the RL reward is the real ensemble mean (the released code used only the last member / 5), the
-control penalty is each env's own Gym weight (the released code used 0.1 for all), and each member
-trains on 5,000 pairs of length 50 (the released code: 10,000 pairs of length <= 40).
+The numbers are the paper's (§5.1, App. B) where it gives them and the authors' released code where it does not;
+docs/paper_vs_code.md lists every place where the two differ and which one this script follows.
 """
+
 import json
+import math
 import os
 import random
 import sys
@@ -19,9 +19,9 @@ from dataclasses import dataclass
 from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
-from gymnasium.envs.mujoco import MujocoEnv
 import matplotlib
 import mujoco
+from gymnasium.envs.mujoco import MujocoEnv
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -33,13 +33,26 @@ import torch.optim as optim  # noqa: E402
 import tyro  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
-# Paper §5.1: each stage is the worst N trajectories by true return.
 # Env options that differ from Gymnasium's defaults, the same as gen_demos_ppo.py's: Ant-v5 without the
 # 78 contact-force values (27-d observation). A demo file records the options it was made with.
 ENV_KWARGS = {"Ant-v5": {"include_cfrc_ext_in_observation": False}}
+# Paper §5.1: each stage is the worst N trajectories by true return.
 STAGES = {"HalfCheetah-v5": (9, 12, 24), "Hopper-v5": (9, 12, 18), "Ant-v5": (12, 40)}
-DEMO_KEYS = ("obs", "actions", "rewards", "x_position", "traj_ptr", "episode_ptr", "traj_checkpoint",
-             "traj_return", "traj_distance", "meta")
+DEMO_KEYS = (
+    "obs",
+    "actions",
+    "rewards",
+    "x_position",
+    "traj_ptr",
+    "episode_ptr",
+    "traj_checkpoint",
+    "traj_return",
+    "traj_distance",
+    "meta",
+)
+# evaluation env seeds: seed * 1000 + EVAL_SEED_OFFSET + episode, apart from training seeds
+EVAL_SEED_OFFSET = 17
+REPO_DIR = os.path.dirname(os.path.abspath(__file__))
 
 
 @dataclass
@@ -49,25 +62,28 @@ class Args:
     stage: int = 1
     """paper stage: the worst N demos by true return (HalfCheetah 9/12/24, Hopper 9/12/18, Ant 12/40)"""
     num_demos: Optional[int] = None
-    """use the worst N demos instead of a stage"""
-    demos: Optional[str] = None
-    """demo file from gen_demos_ppo.py; None: the shipped demos/<env>.npz"""
+    """use the worst N demos instead of a stage (None: off, use --stage)"""
+    demos: str = os.path.join(REPO_DIR, "demos", "HalfCheetah-v5.npz")
+    """demo file from gen_demos_ppo.py (default: the shipped demos/<env>.npz)"""
     ranking: Literal["gt", "time", "noisy"] = "gt"
     """rank demos by true return, by checkpoint (time-ordered, paper §5.3), or by true return with noise"""
     noise_swaps: int = 0
-    """--ranking noisy: number of random adjacent swaps applied to the true order (SPEC §6)"""
+    """--ranking noisy: number of random adjacent swaps applied to the true order (paper §5.3)"""
     seed: int = 1
     """seed of pair sampling, reward nets, PPO and evaluation"""
 
-    # reward learning (paper §5.1, SPEC §2)
+    # reward learning (paper §5.1)
     ensemble_size: int = 5
     """reward nets, each trained on its own random pairs"""
     num_pairs: int = 5000
     """training snippet pairs per ensemble member"""
     num_val_pairs: int = 1000
     """held-out validation pairs per ensemble member"""
+    snippet_mode: Literal["window", "episode"] = "window"
+    """window: snippets of --snippet-len steps anywhere in a demo (its episodes back to back; paper §5.1);
+    episode: a window inside one random episode, the whole episode when it is shorter (the authors' code)"""
     snippet_len: int = 50
-    """length of each partial trajectory"""
+    """steps per snippet (paper 50; the authors' code: at most 40, whole shorter episodes)"""
     reward_steps: int = 10000
     """Adam steps per ensemble member"""
     reward_batch_size: int = 64
@@ -75,15 +91,23 @@ class Args:
     reward_lr: float = 1e-4
     """Adam learning rate of the reward nets"""
     reward_l2: float = 0.01
-    """weight of the L2 penalty sum ||W||^2 over weight matrices (authors' code)"""
+    """weight of the L2 penalty sum ||W||^2 over weight matrices (the authors' code; the paper gives none)"""
     reward_only: bool = False
     """stop after reward learning and its evaluation"""
     reward_model: Optional[str] = None
-    """reuse a saved reward ensemble (a run's reward_model.pt) and skip reward learning"""
-    ctrl_cost: Optional[float] = None
-    """control penalty weight c in r = mean_k r_k/std_k - c*sum(a^2); None: the env's Gym ctrl_cost_weight"""
+    """reuse a saved reward ensemble (a run's reward_model.pt) and skip reward learning (None: learn one)"""
 
-    # PPO on the learned reward (SPEC §2: Baselines / CleanRL ppo_continuous_action defaults)
+    # the RL reward (paper §5.1)
+    rl_reward: Literal["demo_std", "running_std", "authors"] = "demo_std"
+    """demo_std: mean_k r_k/std_k with std_k over the demo states, fixed after reward learning;
+    running_std: each member divided by the running std of its RL-time outputs, clipped to +-10, then the mean (the
+    authors' normalisation); authors: as running_std but only the last member / K, as the released code computed it"""
+    ctrl_cost: float = 0.1
+    """control penalty weight c in r - c*sum(a^2) (default: the env's own Gym ctrl_cost_weight)"""
+    ctrl_action: Literal["applied", "raw"] = "applied"
+    """action the control penalty sees: the clipped action the env applied, or the raw Gaussian sample (the authors')"""
+
+    # PPO on the learned reward (paper §5.1: Baselines defaults, equal to CleanRL ppo_continuous_action's)
     total_timesteps: int = 1_000_000
     """PPO environment steps"""
     num_envs: int = 1
@@ -109,22 +133,43 @@ class Args:
     max_grad_norm: float = 0.5
     """gradient clipping"""
     bootstrap_truncated: bool = False
-    """bootstrap the value at time-limit truncation (the paper's code treated it as termination)"""
+    """bootstrap the value at time-limit truncation (Baselines, used by the authors, treats it as termination)"""
 
     eval_episodes: int = 5
     """stochastic rollouts of the final policy (paper: 5 per run)"""
     run_name: Optional[str] = None
-    """folder under runs/; None: <env>__trex__s<stage>__<ranking>__<seed>__<unix time>"""
+    """folder under runs/ (None: <env>__trex__s<stage>__<ranking>__<seed>__<unix time>)"""
     save_every: int = 10
-    """PPO updates between resume checkpoints"""
+    """PPO iterations between resume checkpoints"""
     resume: bool = False
     """continue the run in runs/<run_name> from its last checkpoint"""
     capture_video: bool = False
     """save a GIF of the first evaluation episode to runs/<run_name>/videos/"""
 
 
+def env_from_argv(argv, default):
+    """The --env (or --env-id) value on the command line, read before tyro parses the rest."""
+    for i, arg in enumerate(argv):
+        if arg in ("--env", "--env-id") and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(("--env=", "--env-id=")):
+            return arg.split("=", 1)[1]
+    return default
+
+
+def env_defaults(env_id):
+    """The defaults that depend on the env, so that --help shows the values a run uses."""
+    defaults = {"demos": os.path.join(REPO_DIR, "demos", f"{env_id}.npz")}
+    try:
+        with gym.make(env_id, **ENV_KWARGS.get(env_id, {})) as probe:
+            defaults["ctrl_cost"] = float(getattr(probe.unwrapped, "_ctrl_cost_weight", 0.0))
+    except Exception:
+        pass  # an unknown env is reported by run()
+    return defaults
+
+
 class UserError(Exception):
-    """Bad input: reported as one line, exit status 2."""
+    """Bad input: reported as one line, exit status 1."""
 
 
 def save_atomic(path, save_fn):
@@ -137,12 +182,14 @@ def save_atomic(path, save_fn):
 def silence_settotalmass_warning():
     """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
     warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
-    mujoco.set_mju_user_warning(lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr))
+    mujoco.set_mju_user_warning(
+        lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr)
+    )
 
 
 def make_env(env_id, render_mode=None):
-    # no ClipAction wrapper: the scripts clip actions themselves, so that the control penalty and the
-    # demo files see the action the env applied
+    # no ClipAction wrapper: the script clips actions itself, so that the control penalty and the demo files see the
+    # action the env applied
     def thunk():
         return gym.make(env_id, render_mode=render_mode, **ENV_KWARGS.get(env_id, {}))
 
@@ -152,12 +199,13 @@ def make_env(env_id, render_mode=None):
 # ---- Demonstrations and their ranking (paper §5.1, §5.3) ----
 @dataclass
 class Demo:
-    """One trajectory with everything known about it, kept together (SPEC §8)."""
+    """One trajectory with everything known about it, kept together, so that returns never lose their states."""
+
     obs: np.ndarray  # (T, obs_dim) float32, all episodes of one checkpoint back to back
+    episode_lengths: np.ndarray  # (E,) int, the episodes inside obs, in order
     true_return: float  # mean episode return
     distance: float  # mean final x position
     checkpoint: int  # PPO update that produced it
-    num_episodes: int
 
 
 def load_demos(path, env_id):
@@ -168,29 +216,45 @@ def load_demos(path, env_id):
         with np.load(path, allow_pickle=False) as f:
             missing = [k for k in DEMO_KEYS if k not in f.files]
             if missing:
-                raise UserError(f"'{path}' is not a demo file (missing {', '.join(missing)}); "
-                                f"make one with: python gen_demos_ppo.py --env {env_id}")
-            data = {k: f[k] for k in ("obs", "traj_ptr", "episode_ptr", "traj_checkpoint", "traj_return",
-                                      "traj_distance", "meta")}
+                raise UserError(
+                    f"'{path}' is not a demo file (missing {', '.join(missing)}); "
+                    f"make one with: python gen_demos_ppo.py --env {env_id}"
+                )
+            data = {
+                k: f[k] for k in ("obs", "traj_ptr", "episode_ptr", "traj_checkpoint", "traj_return", "traj_distance", "meta")
+            }
         meta = json.loads(str(data["meta"]))
     except UserError:
         raise
     except Exception as e:
-        raise UserError(f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a "
-                        f"demo file; regenerate it with: python gen_demos_ppo.py --env {env_id}") from None
+        raise UserError(
+            f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a "
+            f"demo file; regenerate it with: python gen_demos_ppo.py --env {env_id}"
+        ) from None
     if meta.get("env_id") != env_id:
-        raise UserError(f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
-                        f"{meta.get('env_id')} or a demo file for {env_id}")
+        raise UserError(
+            f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
+            f"{meta.get('env_id')} or a demo file for {env_id}"
+        )
     if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
-        raise UserError(f"demo file '{path}' was made with env options {meta.get('env_kwargs', {})}, this script "
-                        f"uses {ENV_KWARGS.get(env_id, {})}; regenerate it with: python gen_demos_ppo.py --env {env_id}")
+        raise UserError(
+            f"demo file '{path}' was made with env options {meta.get('env_kwargs', {})}, this script "
+            f"uses {ENV_KWARGS.get(env_id, {})}; regenerate it with: python gen_demos_ppo.py --env {env_id}"
+        )
     traj_ptr, episode_ptr = data["traj_ptr"], data["episode_ptr"]
     demos = []
     for i in range(len(traj_ptr) - 1):
         start, end = traj_ptr[i], traj_ptr[i + 1]
-        demos.append(Demo(obs=data["obs"][start:end], true_return=float(data["traj_return"][i]),
-                          distance=float(data["traj_distance"][i]), checkpoint=int(data["traj_checkpoint"][i]),
-                          num_episodes=int(np.sum((episode_ptr[:-1] >= start) & (episode_ptr[:-1] < end)))))
+        episode_starts = episode_ptr[(episode_ptr >= start) & (episode_ptr <= end)]
+        demos.append(
+            Demo(
+                obs=data["obs"][start:end],
+                episode_lengths=np.diff(episode_starts),
+                true_return=float(data["traj_return"][i]),
+                distance=float(data["traj_distance"][i]),
+                checkpoint=int(data["traj_checkpoint"][i]),
+            )
+        )
     return sorted(demos, key=lambda d: d.true_return)
 
 
@@ -201,7 +265,7 @@ def rank_demos(demos, ranking, noise_swaps, rng):
         return sorted(range(len(demos)), key=lambda i: demos[i].checkpoint)
     order = list(range(len(demos)))
     if ranking == "noisy":
-        for _ in range(noise_swaps):  # SPEC §6: random adjacent swaps of the true order
+        for _ in range(noise_swaps):  # paper §5.3: random adjacent swaps of the true order
             i = int(rng.integers(len(order) - 1))
             order[i], order[i + 1] = order[i + 1], order[i]
     return order
@@ -215,45 +279,75 @@ def total_order_correctness(order, true_returns):
 
 
 # ---- Pair sampler (paper §4: partial trajectories, labels from the trajectory ranking) ----
-def sample_pairs(lengths, ranks, num_pairs, snippet_len, rng):
-    """Random pairs of distinct demos with independent random snippet starts.
-    Returns int arrays (demo_a, start_a, demo_b, start_b, label); label = 1 if demo_b ranks higher."""
+def flatten_demos(demos):
+    """All demo states in one tensor, so that a snippet is an index range (no copies of states). Returns the tensor,
+    each demo's offset into it, and the start offset and length of every episode, grouped by demo."""
+    lengths = np.array([len(d.obs) for d in demos])
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    episode_start = np.concatenate(
+        [o + np.concatenate([[0], np.cumsum(d.episode_lengths)[:-1]]) for o, d in zip(offsets, demos)]
+    )
+    episode_len = np.concatenate([d.episode_lengths for d in demos])
+    first_episode = np.concatenate([[0], np.cumsum([len(d.episode_lengths) for d in demos])])
+    episodes = {"start": episode_start, "length": episode_len, "first": first_episode}
+    return torch.as_tensor(np.concatenate([d.obs for d in demos])), lengths, offsets, episodes
+
+
+def sample_pairs(lengths, offsets, episodes, ranks, num_pairs, snippet_len, snippet_mode, rng):
+    """Random pairs of distinct demos, one snippet of each. Returns int arrays (start_a, len_a, start_b, len_b, label):
+    snippet starts as offsets into the flattened demo states, and label = 1 if the demo of b ranks higher.
+    window: a snippet_len window anywhere in the demo; it may contain an episode reset.
+    episode: a random episode of the demo, a snippet_len window inside it, or the whole episode when it is shorter.
+    Short episodes then give snippets of unequal length, which pins the constant in r_hat that equal lengths leave free
+    (eq. 3 is unchanged by r_hat + c only when both snippets have the same length)."""
     n = len(lengths)
     demo_a = rng.integers(n, size=num_pairs)
     demo_b = (demo_a + rng.integers(1, n, size=num_pairs)) % n  # never the same demo, so never equal rank
-    start_a = rng.integers(lengths[demo_a] - snippet_len + 1)
-    start_b = rng.integers(lengths[demo_b] - snippet_len + 1)
     label = (ranks[demo_b] > ranks[demo_a]).astype(np.int64)
-    return demo_a, start_a, demo_b, start_b, label
+
+    def snippets(demo):
+        if snippet_mode == "window":
+            return offsets[demo] + rng.integers(lengths[demo] - snippet_len + 1), np.full(num_pairs, snippet_len)
+        num_episodes = episodes["first"][demo + 1] - episodes["first"][demo]
+        episode = episodes["first"][demo] + (rng.random(num_pairs) * num_episodes).astype(np.int64)
+        length = np.minimum(episodes["length"][episode], snippet_len)
+        return episodes["start"][episode] + rng.integers(episodes["length"][episode] - length + 1), length
+
+    (start_a, len_a), (start_b, len_b) = snippets(demo_a), snippets(demo_b)
+    return start_a, len_a, start_b, len_b, label
 
 
-# ---- Reward net and ensemble (SPEC §2: 3 FC layers of 256, init N(0, 0.02^2)) ----
-class RewardNet(nn.Module):
-    def __init__(self, obs_dim):
+# ---- Reward net (paper §5.1 and the authors' code: 3 FC layers of 256, init N(0, 0.02^2)) and ensemble ----
+class RewardEnsemble(nn.Module):
+    """K reward nets r_k(s), each Linear(obs, 256)-ReLU-Linear(256, 256)-ReLU-Linear(256, 1), stored as stacked weights
+    so that one batched matmul runs all members (each member keeps its own initialisation, pairs and minibatches).
+    forward(obs) returns each member's r_k per state, (K, ...); the RL reward combines them (paper §5.1)."""
+
+    def __init__(self, obs_dim, num_members, seed=0):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1))
-        for layer in self.net:
-            if isinstance(layer, nn.Linear):
-                nn.init.normal_(layer.weight, std=0.02)
-                nn.init.zeros_(layer.bias)
+        sizes = [(obs_dim, 256), (256, 256), (256, 1)]
+        weights = [[] for _ in sizes]
+        for k in range(num_members):  # member k's init depends on (seed, k) only
+            generator = torch.Generator().manual_seed(seed * 1000 + k)
+            for i, (n_in, n_out) in enumerate(sizes):
+                weights[i].append(torch.randn(n_in, n_out, generator=generator) * 0.02)
+        self.weights = nn.ParameterList([nn.Parameter(torch.stack(w)) for w in weights])
+        self.biases = nn.ParameterList([nn.Parameter(torch.zeros(num_members, 1, n_out)) for _, n_out in sizes])
+        self.register_buffer("member_std", torch.ones(num_members))  # std_k over the demo states, set after training
 
     def forward(self, obs):
-        return self.net(obs).squeeze(-1)
+        """obs (N, obs_dim), the same states for every member, or (K, N, obs_dim), one batch per member -> (K, N)."""
+        batch_shape = obs.shape[:-1]
+        x = obs.reshape(-1, obs.shape[-1]) if obs.dim() == 2 else obs.reshape(len(self.member_std), -1, obs.shape[-1])
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(b, x.expand(len(w), *x.shape[-2:]) if x.dim() == 2 else x, w)
+            if i < len(self.weights) - 1:
+                x = F.relu(x)
+        return x.reshape(len(self.member_std), *batch_shape[-1 if obs.dim() == 2 else 1 :])
 
     def l2(self):
-        return sum((layer.weight**2).sum() for layer in self.net if isinstance(layer, nn.Linear))
-
-
-class RewardEnsemble(nn.Module):
-    """r(s) = mean_k r_k(s) / std_k (paper §5.1); std_k is fixed after training, over the demo states."""
-
-    def __init__(self, members):
-        super().__init__()
-        self.members = nn.ModuleList(members)
-        self.register_buffer("member_std", torch.ones(len(members)))
-
-    def forward(self, obs):
-        return torch.stack([m(obs) for m in self.members], -1).div(self.member_std).mean(-1)
+        """sum ||W||^2 over the weight matrices, per member (K,) (the authors' code)"""
+        return sum((w**2).sum((1, 2)) for w in self.weights)
 
 
 def trex_loss(returns_a, returns_b, label):
@@ -261,72 +355,88 @@ def trex_loss(returns_a, returns_b, label):
     return F.cross_entropy(torch.stack([returns_a, returns_b], 1), label)
 
 
-def snippet_returns(net, obs_flat, starts, snippet_len):
-    """Sum of predicted rewards over each snippet; snippets are index ranges into obs_flat."""
-    idx = torch.as_tensor(starts)[:, None] + torch.arange(snippet_len)
-    return net(obs_flat[idx]).sum(-1)
+def snippet_returns(ensemble, obs_flat, starts, lengths, snippet_len):
+    """Sum of each member's predicted rewards over each snippet, (K, B). starts and lengths are (K, B) index ranges
+    into obs_flat (one batch of snippets per member); a snippet shorter than snippet_len is padded and masked."""
+    steps = torch.arange(snippet_len)
+    valid = steps < torch.as_tensor(lengths)[..., None]
+    idx = torch.where(valid, torch.as_tensor(starts)[..., None] + steps, 0).reshape(len(valid), -1)
+    # each state once per member: the snippets of a minibatch overlap, and short ones are padded
+    uniques = [torch.unique(row, return_inverse=True) for row in idx]
+    width = max(len(states) for states, _ in uniques)
+    states = torch.stack([F.pad(states, (0, width - len(states))) for states, _ in uniques])
+    r = torch.gather(ensemble(obs_flat[states]), 1, torch.stack([inverse for _, inverse in uniques]))
+    return (r.reshape(valid.shape) * valid).sum(-1)
 
 
-def pair_accuracy(net, obs_flat, pairs, offsets, snippet_len):
-    demo_a, start_a, demo_b, start_b, label = pairs
-    with torch.no_grad():
-        ret_a = snippet_returns(net, obs_flat, offsets[demo_a] + start_a, snippet_len)
-        ret_b = snippet_returns(net, obs_flat, offsets[demo_b] + start_b, snippet_len)
-    return ((ret_b > ret_a).long() == torch.as_tensor(label)).float().mean().item()
-
-
-def train_reward_member(net, obs_flat, offsets, train_pairs, val_pairs, args, member, writer):
-    """Adam on minibatches of snippet pairs (paper §5.1), L2 on the weights (authors' code)."""
-    optimizer = optim.Adam(net.parameters(), lr=args.reward_lr)
-    demo_a, start_a, demo_b, start_b, label = train_pairs
-    rng = np.random.default_rng([args.seed, member, 1])
-    for step in range(1, args.reward_steps + 1):
-        mb = rng.integers(len(label), size=args.reward_batch_size)
-        ret_a = snippet_returns(net, obs_flat, offsets[demo_a[mb]] + start_a[mb], args.snippet_len)
-        ret_b = snippet_returns(net, obs_flat, offsets[demo_b[mb]] + start_b[mb], args.snippet_len)
-        loss = trex_loss(ret_a, ret_b, torch.as_tensor(label[mb])) + args.reward_l2 * net.l2()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        if step % 500 == 0 or step == args.reward_steps:
-            val_acc = pair_accuracy(net, obs_flat, val_pairs, offsets, args.snippet_len)
-            writer.add_scalar(f"reward/loss_member{member}", loss.item(), step)
-            writer.add_scalar(f"reward/val_accuracy_member{member}", val_acc, step)
-            print(f"\rreward net {member + 1}/{args.ensemble_size} step {step:6d}/{args.reward_steps} "
-                  f"loss {loss.item():.4f} val acc {val_acc:.3f}", end="", flush=True)
-    print()
-    return pair_accuracy(net, obs_flat, val_pairs, offsets, args.snippet_len)
-
-
-def flatten_demos(demos):
-    """All demo states in one tensor; a snippet is then an index range (no copies, SPEC §8)."""
-    lengths = np.array([len(d.obs) for d in demos])
-    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    return torch.as_tensor(np.concatenate([d.obs for d in demos])), lengths, offsets
+def pair_accuracy(ensemble, obs_flat, pairs, snippet_len):
+    """Fraction of pairs each member orders like the ranking, (K,); pairs as sample_pairs returns, stacked per member."""
+    start_a, len_a, start_b, len_b, label = pairs
+    with torch.inference_mode():
+        ret_a = snippet_returns(ensemble, obs_flat, start_a, len_a, snippet_len)
+        ret_b = snippet_returns(ensemble, obs_flat, start_b, len_b, snippet_len)
+    return ((ret_b > ret_a).long() == torch.as_tensor(label)).float().mean(-1).numpy()
 
 
 def learn_reward(train_demos, ranks, obs_dim, args, writer):
-    """Reward inference (paper §4): each member on its own random pairs; returns the ensemble with its
-    normalisation constants and the members' validation accuracies."""
-    obs_flat, lengths, offsets = flatten_demos(train_demos)
-    members, val_accuracies = [], []
-    for k in range(args.ensemble_size):
-        torch.manual_seed(args.seed * 1000 + k)
-        net = RewardNet(obs_dim)
+    """Reward inference (paper §4, §5.1): each member on its own random pairs and minibatches, Adam, L2 on the weights
+    (the authors' code); all members in one stacked model. Returns the ensemble with its normalisation constants and
+    the members' validation accuracies."""
+    obs_flat, lengths, offsets, episodes = flatten_demos(train_demos)
+    K = args.ensemble_size
+    ensemble = RewardEnsemble(obs_dim, K, args.seed)
+    train_pairs, val_pairs = [], []
+    for k in range(K):
         pair_rng = np.random.default_rng([args.seed, k])
-        train_pairs = sample_pairs(lengths, ranks, args.num_pairs, args.snippet_len, pair_rng)
-        val_pairs = sample_pairs(lengths, ranks, args.num_val_pairs, args.snippet_len, pair_rng)
-        val_accuracies.append(train_reward_member(net, obs_flat, offsets, train_pairs, val_pairs, args, k, writer))
-        members.append(net)
-    ensemble = RewardEnsemble(members)
-    with torch.no_grad():
-        ensemble.member_std.copy_(torch.stack([m(obs_flat) for m in members]).std(1))
-    return ensemble, val_accuracies
+        sample = (lengths, offsets, episodes, ranks)
+        train_pairs.append(sample_pairs(*sample, args.num_pairs, args.snippet_len, args.snippet_mode, pair_rng))
+        val_pairs.append(sample_pairs(*sample, args.num_val_pairs, args.snippet_len, args.snippet_mode, pair_rng))
+    train_pairs = [np.stack(field) for field in zip(*train_pairs)]  # each (K, num_pairs)
+    val_pairs = [np.stack(field) for field in zip(*val_pairs)]
+    start_a, len_a, start_b, len_b, label = train_pairs
+    minibatch_rngs = [np.random.default_rng([args.seed, k, 1]) for k in range(K)]
+    optimizer = optim.Adam(ensemble.parameters(), lr=args.reward_lr)
+    rows = np.arange(K)[:, None]
+    for step in range(1, args.reward_steps + 1):
+        mb = np.stack([rng.integers(args.num_pairs, size=args.reward_batch_size) for rng in minibatch_rngs])
+        starts = np.concatenate([start_a[rows, mb], start_b[rows, mb]], 1)
+        snippet_lens = np.concatenate([len_a[rows, mb], len_b[rows, mb]], 1)
+        ret_a, ret_b = snippet_returns(ensemble, obs_flat, starts, snippet_lens, args.snippet_len).chunk(2, 1)
+        member_loss = torch.stack([trex_loss(ret_a[k], ret_b[k], torch.as_tensor(label[k, mb[k]])) for k in range(K)])
+        member_loss = member_loss + args.reward_l2 * ensemble.l2()
+        optimizer.zero_grad()
+        member_loss.sum().backward()  # the members share no parameter: each gets the gradient of its own loss
+        optimizer.step()
+        if step % 500 == 0 or step == args.reward_steps:
+            val_acc = pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len)
+            for k in range(K):
+                writer.add_scalar(f"reward/loss_member{k}", member_loss[k].item(), step)
+                writer.add_scalar(f"reward/val_accuracy_member{k}", val_acc[k], step)
+            print(
+                f"\rreward nets step {step:6d}/{args.reward_steps} loss {member_loss.mean().item():.4f} "
+                f"val acc {val_acc.mean():.3f}",
+                end="",
+                flush=True,
+            )
+    print()
+    with torch.inference_mode():
+        ensemble.member_std.copy_(ensemble(obs_flat).std(1))
+    return ensemble, pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
 
 
 def save_reward_model(path, ensemble, env_id, obs_dim):
-    save_atomic(path, lambda p: torch.save({"env": env_id, "obs_dim": obs_dim, "ensemble_size": len(ensemble.members),
-                                            "state_dict": ensemble.state_dict()}, p))
+    save_atomic(
+        path,
+        lambda p: torch.save(
+            {
+                "env": env_id,
+                "obs_dim": obs_dim,
+                "ensemble_size": len(ensemble.member_std),
+                "state_dict": ensemble.state_dict(),
+            },
+            p,
+        ),
+    )
 
 
 def load_reward_model(path, env_id, obs_dim):
@@ -334,11 +444,12 @@ def load_reward_model(path, env_id, obs_dim):
         raise UserError(f"reward model '{path}' not found; train one with: python trex_mujoco.py --env {env_id} --reward-only")
     try:
         saved = torch.load(path, map_location="cpu", weights_only=True)
-        ensemble = RewardEnsemble([RewardNet(saved["obs_dim"]) for _ in range(saved["ensemble_size"])])
+        ensemble = RewardEnsemble(saved["obs_dim"], saved["ensemble_size"])
         ensemble.load_state_dict(saved["state_dict"])
     except Exception as e:
-        raise UserError(f"cannot read reward model '{path}' ({type(e).__name__}); it is corrupt or not a "
-                        f"trex_mujoco.py reward_model.pt") from None
+        raise UserError(
+            f"cannot read reward model '{path}' ({type(e).__name__}); it is corrupt or not a trex_mujoco.py reward_model.pt"
+        ) from None
     if saved["env"] != env_id or saved["obs_dim"] != obs_dim:
         raise UserError(f"reward model '{path}' was learned for {saved['env']}, not {env_id}")
     return ensemble
@@ -361,27 +472,57 @@ def pearson(x, y):
     return float(np.corrcoef(x, y)[0, 1])
 
 
-def predicted_returns(ensemble, demos):
-    """Predicted return per episode, comparable with Demo.true_return (a mean episode return)."""
-    with torch.no_grad():
-        return np.array([ensemble(torch.as_tensor(d.obs)).sum().item() / d.num_episodes for d in demos])
+def normalised_reward(ensemble, obs):
+    """mean_k r_k(s) / std_k per state (paper §5.1), without the control penalty."""
+    with torch.inference_mode():
+        return (ensemble(torch.as_tensor(obs, dtype=torch.float32)) / ensemble.member_std[:, None]).mean(0).numpy()
 
 
-def evaluate_reward(ensemble, demos, num_train, val_accuracies, run_dir, writer, env_id, train_label):
+def random_policy_states(env_id, steps, seed):
+    """States reached by a uniform-random policy: where PPO starts, and where the sign of r_hat decides whether living
+    pays on an env that ends an episode when the robot falls."""
+    env = make_env(env_id)()
+    env.action_space.seed(seed)
+    states, (obs, _) = [], env.reset(seed=seed)
+    while len(states) < steps:
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        states.append(obs)
+        if terminated or truncated:
+            obs, _ = env.reset()
+    env.close()
+    return np.asarray(states, np.float32)
+
+
+def evaluate_reward(ensemble, demos, num_train, val_accuracies, run_dir, writer, env_id, train_label, seed):
     """Predicted vs true return over every trajectory in the demo file; the first num_train are the
-    training demos (the worst N), the rest are held out (all better than the best training demo)."""
+    training demos (the worst N), the rest are held out (all better than the best training demo). Also the mean
+    reward per state on the demos and on random-policy states: the constant in r_hat that PPO sees."""
     true = np.array([d.true_return for d in demos])
-    pred = predicted_returns(ensemble, demos)
+    per_state = [normalised_reward(ensemble, d.obs) for d in demos]
+    pred = np.array([r.sum() / len(d.episode_lengths) for r, d in zip(per_state, demos)])  # per episode, as true_return
     heldout = slice(num_train, None)
+    rho_heldout = spearman(true[heldout], pred[heldout]) if len(demos) - num_train > 1 else None
     metrics = {
-        "val_accuracy": float(np.mean(val_accuracies)) if val_accuracies else None,
+        "val_accuracy": float(np.mean(val_accuracies)),
         "val_accuracy_members": [float(a) for a in val_accuracies],
         "pearson_all": pearson(true, pred),
         "spearman_all": spearman(true, pred),
         "pearson_heldout": pearson(true[heldout], pred[heldout]) if len(demos) - num_train > 1 else None,
-        "spearman_heldout": spearman(true[heldout], pred[heldout]) if len(demos) - num_train > 1 else None,
-        "trajectories": [{"checkpoint": d.checkpoint, "true_return": d.true_return, "predicted_return": float(p),
-                          "distance": d.distance, "demo": i < num_train} for i, (d, p) in enumerate(zip(demos, pred))],
+        "spearman_heldout": rho_heldout,
+        "mean_reward_per_state_random": float(normalised_reward(ensemble, random_policy_states(env_id, 2000, seed)).mean()),
+        "mean_reward_per_state_worst_demo": float(per_state[0].mean()),
+        "mean_reward_per_state_best_demo": float(per_state[num_train - 1].mean()),
+        "trajectories": [
+            {
+                "checkpoint": d.checkpoint,
+                "true_return": d.true_return,
+                "predicted_return": float(p),
+                "mean_reward_per_state": float(r.mean()),
+                "distance": d.distance,
+                "demo": i < num_train,
+            }
+            for i, (d, p, r) in enumerate(zip(demos, pred, per_state))
+        ],
     }
     # Fig. 3: predictions rescaled to the true returns' range
     scaled = (pred - pred.min()) / (pred.max() - pred.min() + 1e-12) * (true.max() - true.min()) + true.min()
@@ -391,13 +532,23 @@ def evaluate_reward(ensemble, demos, num_train, val_accuracies, run_dir, writer,
     ax.scatter(true[:num_train], scaled[:num_train], c="tab:red", s=22, label=f"demos ({train_label})")
     ax.set_xlabel("ground-truth return")
     ax.set_ylabel("predicted return (rescaled)")
-    ax.set_title(f"{env_id}: Spearman {metrics['spearman_all']:.2f}, held out {metrics['spearman_heldout'] or float('nan'):.2f}")
+    heldout_text = "n/a" if rho_heldout is None else f"{rho_heldout:.2f}"
+    ax.set_title(f"{env_id}: Spearman {metrics['spearman_all']:.2f}, held out {heldout_text}")
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     save_atomic(os.path.join(run_dir, "extrapolation.png"), lambda p: fig.savefig(p, dpi=110, format="png"))
     writer.add_figure("reward/extrapolation", fig)
     plt.close(fig)
-    for key in ("val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout"):
+    for key in (
+        "val_accuracy",
+        "pearson_all",
+        "spearman_all",
+        "pearson_heldout",
+        "spearman_heldout",
+        "mean_reward_per_state_random",
+        "mean_reward_per_state_worst_demo",
+        "mean_reward_per_state_best_demo",
+    ):
         if metrics[key] is not None:
             writer.add_scalar(f"reward/{key}", metrics[key], 0)
     return metrics
@@ -441,13 +592,17 @@ class Agent(nn.Module):
     def __init__(self, obs_dim, act_dim):
         super().__init__()
         self.critic = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(),
-            layer_init(nn.Linear(64, 64)), nn.Tanh(),
+            layer_init(nn.Linear(obs_dim, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, 64)),
+            nn.Tanh(),
             layer_init(nn.Linear(64, 1), std=1.0),
         )
         self.actor_mean = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, 64)), nn.Tanh(),
-            layer_init(nn.Linear(64, 64)), nn.Tanh(),
+            layer_init(nn.Linear(obs_dim, 64)),
+            nn.Tanh(),
+            layer_init(nn.Linear(64, 64)),
+            nn.Tanh(),
             layer_init(nn.Linear(64, act_dim), std=0.01),
         )
         self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
@@ -456,53 +611,98 @@ class Agent(nn.Module):
         return self.critic(x)
 
     def get_action_and_value(self, x, action=None):
-        mean = self.actor_mean(x)
-        dist = torch.distributions.Normal(mean, self.actor_logstd.expand_as(mean).exp())
+        action_mean = self.actor_mean(x)
+        action_logstd = self.actor_logstd.expand_as(action_mean)
+        action_std = torch.exp(action_logstd)
+        probs = torch.distributions.Normal(action_mean, action_std)
         if action is None:
-            action = dist.sample()
-        return action, dist.log_prob(action).sum(1), dist.entropy().sum(1), self.critic(x)
+            action = probs.sample()
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
+
+    def sample_action_and_value(self, x):
+        """get_action_and_value(x) for the rollout, without torch.distributions: the same draw, log-prob and value."""
+        action_mean = self.actor_mean(x)
+        action_std = torch.exp(self.actor_logstd.expand_as(action_mean))
+        action = torch.normal(action_mean, action_std)
+        log_prob = -((action - action_mean) ** 2) / (2 * action_std**2) - action_std.log() - math.log(math.sqrt(2 * math.pi))
+        return action, log_prob.sum(1), self.critic(x)
 
 
-def learned_reward(ensemble, next_obs, action, ctrl_cost):
-    """Paper §5.1: ensemble mean of std-normalised members plus the Gym control penalty -c*sum(a^2)."""
-    with torch.no_grad():
-        r = ensemble(torch.as_tensor(next_obs, dtype=torch.float32)).numpy()
-    return r - ctrl_cost * np.square(action).sum(-1)
+class LearnedReward:
+    """The reward PPO optimises (paper §5.1): the ensemble's members combined as --rl-reward says, minus the control
+    penalty c * sum(a^2). Scores a whole rollout in one batched pass; the running statistics of --rl-reward
+    running_std/authors are still updated in step order, one step of all envs at a time, as the authors' wrapper did."""
+
+    def __init__(self, ensemble, rl_reward, ctrl_cost):
+        self.ensemble, self.rl_reward, self.ctrl_cost = ensemble, rl_reward, ctrl_cost
+        self.member_rms = RunningMeanStd((len(ensemble.member_std),))
+
+    def __call__(self, next_obs, ctrl_actions):
+        """next_obs (T, N, obs_dim) raw s_{t+1}, ctrl_actions (T, N, act_dim) -> rewards (T, N)."""
+        with torch.inference_mode():
+            member_r = self.ensemble(torch.as_tensor(next_obs, dtype=torch.float32).reshape(-1, next_obs.shape[-1]))
+        member_r = member_r.T.reshape(*next_obs.shape[:2], -1).double().numpy()  # (T, N, K)
+        if self.rl_reward == "demo_std":
+            r = (member_r / self.ensemble.member_std.double().numpy()).mean(-1)
+        else:
+            normalised = np.empty_like(member_r)
+            for t in range(len(member_r)):
+                self.member_rms.update(member_r[t])
+                normalised[t] = np.clip(member_r[t] / np.sqrt(self.member_rms.var + 1e-8), -10.0, 10.0)
+            # the released code summed the members but returned only the last one / K
+            r = normalised.mean(-1) if self.rl_reward == "running_std" else normalised[..., -1] / member_r.shape[-1]
+        return r - self.ctrl_cost * np.square(ctrl_actions).sum(-1)
 
 
-def train_ppo(ensemble, ctrl_cost, obs_dim, act_dim, args, run_dir, writer):
-    envs = gym.vector.SyncVectorEnv([make_env(args.env) for _ in range(args.num_envs)],
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
+    # T-REX: PPO's own seed, whether the reward was learned or loaded (--reward-model), so PPO seeds reuse one reward
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(1)  # small MLPs: one thread is fastest
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
     act_low, act_high = envs.single_action_space.low, envs.single_action_space.high
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
-    num_updates = args.total_timesteps // batch_size
+    num_iterations = args.total_timesteps // batch_size
     agent = Agent(obs_dim, act_dim)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    # obs and return normalisation by hand (VecNormalize), so that r_hat sees the raw observation
     obs_rms, return_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())
-    first_update, global_step = 1, 0
-    ckpt_path = os.path.join(run_dir, "ppo_checkpoint.pt")
+    learned_reward = LearnedReward(ensemble, args.rl_reward, args.ctrl_cost)  # T-REX
+    first_iteration, global_step = 1, 0
+    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
     if args.resume and os.path.exists(ckpt_path):
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         agent.load_state_dict(ckpt["agent"])
         optimizer.load_state_dict(ckpt["optimizer"])
         obs_rms.load_state_dict(ckpt["obs_rms"])
         return_rms.load_state_dict(ckpt["return_rms"])
-        first_update, global_step = ckpt["update"] + 1, ckpt["global_step"]
+        learned_reward.member_rms.load_state_dict(ckpt["member_rms"])
+        first_iteration, global_step = ckpt["iteration"] + 1, ckpt["global_step"]
         torch.set_rng_state(ckpt["torch_rng"])
         np.random.set_state(ckpt["numpy_rng"])
-        print(f"resumed PPO at update {first_update} (step {global_step:,})")
+        print(f"resumed PPO at iteration {first_iteration} (step {global_step:,})")
 
-    obs_buf = torch.zeros((args.num_steps, args.num_envs, obs_dim))
-    act_buf = torch.zeros((args.num_steps, args.num_envs, act_dim))
-    logp_buf = torch.zeros((args.num_steps, args.num_envs))
-    rew_buf = torch.zeros((args.num_steps, args.num_envs))
-    done_buf = torch.zeros((args.num_steps, args.num_envs))
-    val_buf = torch.zeros((args.num_steps, args.num_envs))
+    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))
+    actions = torch.zeros((args.num_steps, args.num_envs, act_dim))
+    logprobs = torch.zeros((args.num_steps, args.num_envs))
+    rewards = torch.zeros((args.num_steps, args.num_envs))
+    dones = torch.zeros((args.num_steps, args.num_envs))
+    values = torch.zeros((args.num_steps, args.num_envs))
+    # T-REX: what r_hat needs, kept for one batched pass after the rollout
+    reached_obs = np.zeros((args.num_steps, args.num_envs, obs_dim), np.float32)
+    ctrl_actions = np.zeros((args.num_steps, args.num_envs, act_dim), np.float32)
+    true_rewards = np.zeros((args.num_steps, args.num_envs))
+    step_dones = np.zeros((args.num_steps, args.num_envs), bool)
+    truncation_values = np.zeros((args.num_steps, args.num_envs))
+    final_x = np.zeros((args.num_steps, args.num_envs))
 
     # a resumed run starts fresh episodes: MuJoCo env state is not checkpointed
-    raw_obs, _ = envs.reset(seed=args.seed + first_update)
-    if first_update == 1:
+    raw_obs, _ = envs.reset(seed=args.seed + first_iteration)
+    if first_iteration == 1:
         obs_rms.update(raw_obs)
     next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), dtype=torch.float32)
     next_done = torch.zeros(args.num_envs)
@@ -512,108 +712,178 @@ def train_ppo(ensemble, ctrl_cost, obs_dim, act_dim, args, run_dir, writer):
     recent_true, recent_learned, recent_distance = [], [], []
     start_time = time.time()
 
-    for update in range(first_update, num_updates + 1):
-        optimizer.param_groups[0]["lr"] = (1.0 - (update - 1.0) / num_updates) * args.learning_rate
-        for step in range(args.num_steps):
+    for iteration in range(first_iteration, num_iterations + 1):
+        frac = 1.0 - (iteration - 1.0) / num_iterations
+        lrnow = frac * args.learning_rate
+        optimizer.param_groups[0]["lr"] = lrnow
+        iteration_start_step = global_step
+
+        for step in range(0, args.num_steps):
             global_step += args.num_envs
-            obs_buf[step], done_buf[step] = next_obs, next_done
-            with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(next_obs)
-            val_buf[step], act_buf[step], logp_buf[step] = value.flatten(), action, logprob
-            applied_action = np.clip(action.numpy(), act_low, act_high)
-            raw_obs, true_reward, terminated, truncated, infos = envs.step(applied_action)
-            done = terminated | truncated
-            # r(s_{t+1}): the observation reached by the step; on a reset step that is final_obs
-            reached_obs = raw_obs.copy()
+            obs[step] = next_obs
+            dones[step] = next_done
+
+            with torch.inference_mode():
+                action, logprob, value = agent.sample_action_and_value(next_obs)
+                values[step] = value.flatten()
+            actions[step] = action
+            logprobs[step] = logprob
+
+            raw_action = action.numpy()
+            applied_action = np.clip(raw_action, act_low, act_high)
+            raw_obs, true_rewards[step], terminations, truncations, infos = envs.step(applied_action)
+            done = terminations | truncations
+            # T-REX: r(s_{t+1}) needs the observation the step reached; on a reset step that is final_obs
+            reached_obs[step] = raw_obs
             for i in np.flatnonzero(done):
-                reached_obs[i] = infos["final_obs"][i]
-            reward = learned_reward(ensemble, reached_obs, applied_action, ctrl_cost)
-            true_ep_return += true_reward
-            learned_ep_return += reward
-            ep_length += 1
-            # reward normalisation by the running std of the discounted return (VecNormalize)
-            discounted_return = discounted_return * args.gamma + reward
-            return_rms.update(discounted_return)
-            norm_reward = np.clip(reward / np.sqrt(return_rms.var + 1e-8), -10, 10)
+                reached_obs[step, i] = infos["final_obs"][i]
+                final_x[step, i] = infos["final_info"]["x_position"][i]
+            ctrl_actions[step] = raw_action if args.ctrl_action == "raw" else applied_action
+            step_dones[step] = done
             if args.bootstrap_truncated:
-                for i in np.flatnonzero(truncated & ~terminated):
-                    final = torch.as_tensor(obs_rms.normalize(reached_obs[i][None]), dtype=torch.float32)
-                    with torch.no_grad():
-                        norm_reward[i] += args.gamma * agent.get_value(final).item()
-            rew_buf[step] = torch.as_tensor(norm_reward, dtype=torch.float32)
-            discounted_return[done] = 0.0
+                for i in np.flatnonzero(truncations & ~terminations):
+                    final = torch.as_tensor(obs_rms.normalize(reached_obs[step, i][None]), dtype=torch.float32)
+                    with torch.inference_mode():
+                        truncation_values[step, i] = args.gamma * agent.get_value(final).item()
             obs_rms.update(raw_obs)
             next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), dtype=torch.float32)
             next_done = torch.as_tensor(done, dtype=torch.float32)
-            for i in np.flatnonzero(done):
-                distance = infos["final_info"]["x_position"][i]
-                writer.add_scalar("charts/episodic_return", true_ep_return[i], global_step)
-                writer.add_scalar("charts/learned_episodic_return", learned_ep_return[i], global_step)
-                writer.add_scalar("charts/episodic_distance", distance, global_step)
-                writer.add_scalar("charts/episodic_length", ep_length[i], global_step)
+
+        # T-REX: the learned reward of the whole rollout in one pass, then VecNormalize's return scaling in step order
+        learned = learned_reward(reached_obs, ctrl_actions)
+        for step in range(args.num_steps):
+            discounted_return = discounted_return * args.gamma + learned[step]
+            return_rms.update(discounted_return)
+            norm_reward = np.clip(learned[step] / np.sqrt(return_rms.var + 1e-8), -10, 10) + truncation_values[step]
+            rewards[step] = torch.as_tensor(norm_reward, dtype=torch.float32)
+            discounted_return[step_dones[step]] = 0.0
+            true_ep_return += true_rewards[step]
+            learned_ep_return += learned[step]
+            ep_length += 1
+            for i in np.flatnonzero(step_dones[step]):
+                episode_step = iteration_start_step + (step + 1) * args.num_envs
+                writer.add_scalar("charts/episodic_return", true_ep_return[i], episode_step)
+                writer.add_scalar("charts/learned_episodic_return", learned_ep_return[i], episode_step)  # T-REX
+                writer.add_scalar("charts/episodic_distance", final_x[step, i], episode_step)
+                writer.add_scalar("charts/episodic_length", ep_length[i], episode_step)
                 recent_true.append(true_ep_return[i])
                 recent_learned.append(learned_ep_return[i])
-                recent_distance.append(distance)
+                recent_distance.append(final_x[step, i])
                 true_ep_return[i], learned_ep_return[i], ep_length[i] = 0.0, 0.0, 0
+        truncation_values[:] = 0.0
 
-        # GAE; truncation counts as termination unless --bootstrap-truncated (SPEC §8)
+        # bootstrap value if not done; truncation counts as termination unless --bootstrap-truncated (as in Baselines)
         with torch.no_grad():
-            next_value = agent.get_value(next_obs).flatten()
-            advantages = torch.zeros_like(rew_buf)
+            next_value = agent.get_value(next_obs).reshape(1, -1)
+            advantages = torch.zeros_like(rewards)
             lastgaelam = 0
             for t in reversed(range(args.num_steps)):
-                next_nonterminal = 1.0 - (next_done if t == args.num_steps - 1 else done_buf[t + 1])
-                next_values = next_value if t == args.num_steps - 1 else val_buf[t + 1]
-                delta = rew_buf[t] + args.gamma * next_values * next_nonterminal - val_buf[t]
-                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * next_nonterminal * lastgaelam
-            returns = advantages + val_buf
+                if t == args.num_steps - 1:
+                    nextnonterminal = 1.0 - next_done
+                    nextvalues = next_value
+                else:
+                    nextnonterminal = 1.0 - dones[t + 1]
+                    nextvalues = values[t + 1]
+                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
+            returns = advantages + values
 
-        b_obs, b_act = obs_buf.reshape(-1, obs_dim), act_buf.reshape(-1, act_dim)
-        b_logp, b_adv, b_ret, b_val = logp_buf.reshape(-1), advantages.reshape(-1), returns.reshape(-1), val_buf.reshape(-1)
+        # flatten the batch
+        b_obs = obs.reshape((-1, obs_dim))
+        b_logprobs = logprobs.reshape(-1)
+        b_actions = actions.reshape((-1, act_dim))
+        b_advantages = advantages.reshape(-1)
+        b_returns = returns.reshape(-1)
+        b_values = values.reshape(-1)
+
+        # Optimizing the policy and value network
         b_inds = np.arange(batch_size)
-        for _ in range(args.update_epochs):
+        clipfracs = []
+        for epoch in range(args.update_epochs):
             np.random.shuffle(b_inds)
             for start in range(0, batch_size, minibatch_size):
-                mb = b_inds[start:start + minibatch_size]
-                _, newlogp, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_act[mb])
-                logratio = newlogp - b_logp[mb]
+                end = start + minibatch_size
+                mb_inds = b_inds[start:end]
+
+                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb_inds], b_actions[mb_inds])
+                logratio = newlogprob - b_logprobs[mb_inds]
                 ratio = logratio.exp()
+
                 with torch.no_grad():
+                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
+                    old_approx_kl = (-logratio).mean()
                     approx_kl = ((ratio - 1) - logratio).mean()
-                mb_adv = (b_adv[mb] - b_adv[mb].mean()) / (b_adv[mb].std() + 1e-8)
-                pg_loss = torch.max(-mb_adv * ratio, -mb_adv * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
-                v_unclipped = (newvalue.flatten() - b_ret[mb]) ** 2
-                v_clipped = b_val[mb] + torch.clamp(newvalue.flatten() - b_val[mb], -args.clip_coef, args.clip_coef)
-                v_loss = 0.5 * torch.max(v_unclipped, (v_clipped - b_ret[mb]) ** 2).mean()
+                    clipfracs += [((ratio - 1.0).abs() > args.clip_coef).float().mean().item()]
+
+                mb_advantages = b_advantages[mb_inds]
+                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
+
+                # Policy loss
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+
+                # Value loss
+                newvalue = newvalue.view(-1)
+                v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
+                v_clipped = b_values[mb_inds] + torch.clamp(
+                    newvalue - b_values[mb_inds],
+                    -args.clip_coef,
+                    args.clip_coef,
+                )
+                v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
+                v_loss_max = torch.max(v_loss_unclipped, v_loss_clipped)
+                v_loss = 0.5 * v_loss_max.mean()
+
                 entropy_loss = entropy.mean()
-                loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+
                 optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
                 optimizer.step()
-        sps = int((global_step - (first_update - 1) * batch_size) / (time.time() - start_time))
+
+        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+
+        sps = int((global_step - (first_iteration - 1) * batch_size) / (time.time() - start_time))
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
         writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
         writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+        writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
         writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+        writer.add_scalar("losses/explained_variance", explained_var, global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
         if recent_true:
-            print(f"PPO update {update:4d}/{num_updates} step {global_step:9,d} SPS {sps:5d} | last episodes: "
-                  f"true return {np.mean(recent_true):8.1f} learned {np.mean(recent_learned):8.1f} "
-                  f"distance {np.mean(recent_distance):7.2f}", flush=True)
+            print(
+                f"PPO iteration {iteration:4d}/{num_iterations} step {global_step:9,d} SPS {sps:5d} | last episodes: "
+                f"true return {np.mean(recent_true):8.1f} learned {np.mean(recent_learned):8.1f} "
+                f"distance {np.mean(recent_distance):7.2f}",
+                flush=True,
+            )
             recent_true, recent_learned, recent_distance = [], [], []
-        if update % args.save_every == 0 or update == num_updates:
-            state = {"agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "obs_rms": obs_rms.state_dict(),
-                     "return_rms": return_rms.state_dict(), "update": update, "global_step": global_step,
-                     "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
+        if iteration % args.save_every == 0 or iteration == num_iterations:
+            state = {
+                "agent": agent.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "obs_rms": obs_rms.state_dict(),
+                "return_rms": return_rms.state_dict(),
+                "member_rms": learned_reward.member_rms.state_dict(),
+                "iteration": iteration,
+                "global_step": global_step,
+                "torch_rng": torch.get_rng_state(),
+                "numpy_rng": np.random.get_state(),
+            }
             save_atomic(ckpt_path, lambda p: torch.save(state, p))
     envs.close()
     return agent, obs_rms, global_step
 
 
 def save_policy(path, agent, obs_rms, env_id):
-    """The policy together with its observation-normalisation statistics (SPEC §8)."""
+    """The policy together with its observation-normalisation statistics, which it cannot act without."""
     save_atomic(path, lambda p: torch.save({"env": env_id, "agent": agent.state_dict(), "obs_rms": obs_rms.state_dict()}, p))
 
 
@@ -626,7 +896,7 @@ def evaluate_policy(agent, obs_rms, env_id, episodes, seed, video_path=None):
         obs, _ = env.reset(seed=seed + ep)
         done, ep_return = False, 0.0
         while not done:
-            with torch.no_grad():
+            with torch.inference_mode():
                 mean = agent.actor_mean(torch.as_tensor(obs_rms.normalize(obs[None]), dtype=torch.float32))
                 action = (mean + agent.actor_logstd.exp() * torch.randn(mean.shape, generator=generator)).numpy()[0]
             obs, reward, terminated, truncated, info = env.step(np.clip(action, env.action_space.low, env.action_space.high))
@@ -642,54 +912,75 @@ def evaluate_policy(agent, obs_rms, env_id, episodes, seed, video_path=None):
 
         os.makedirs(os.path.dirname(video_path), exist_ok=True)
         images = [Image.fromarray(f) for f in frames[::2]]
-        save_atomic(video_path, lambda p: images[0].save(p, format="GIF", save_all=True, append_images=images[1:], duration=40))
-    return {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
-            "mean_distance": float(np.mean(distances)), "std_distance": float(np.std(distances)),
-            "returns": [float(r) for r in returns], "distances": distances}
+        save_atomic(
+            video_path, lambda p: images[0].save(p, format="GIF", save_all=True, append_images=images[1:], duration=40)
+        )
+    return {
+        "episodes": episodes,
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "mean_distance": float(np.mean(distances)),
+        "std_distance": float(np.std(distances)),
+        "returns": [float(r) for r in returns],
+        "distances": distances,
+    }
 
 
 def main():
-    args = tyro.cli(Args)
     silence_settotalmass_warning()
+    env = env_from_argv(sys.argv[1:], Args.env)
+    args = tyro.cli(Args, default=Args(env=env, **env_defaults(env)))
     try:
         run(args)
     except UserError as e:
         sys.exit(f"error: {e}")
 
 
-def run(args):
-    t0 = time.time()
-    command = "python " + " ".join(sys.argv)
+def check_inputs(args):
+    """Every check that needs no run folder; returns (obs_dim, act_dim, number of training demos, the demos)."""
     if args.env not in gym.registry:
         raise UserError(f"unknown env '{args.env}'; use a Gymnasium MuJoCo id such as HalfCheetah-v5, Hopper-v5, Ant-v5")
-    probe = make_env(args.env)()
-    if not isinstance(probe.unwrapped, MujocoEnv):
-        raise UserError(f"'{args.env}' is not a MuJoCo env; trex_mujoco.py runs HalfCheetah-v5, Hopper-v5, Ant-v5 "
-                        f"and other MuJoCo ids")
-    obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
-    ctrl_cost = args.ctrl_cost if args.ctrl_cost is not None else float(getattr(probe.unwrapped, "_ctrl_cost_weight", 0.0))
-    probe.close()
-
+    with make_env(args.env)() as probe:
+        if not isinstance(probe.unwrapped, MujocoEnv):
+            raise UserError(
+                f"'{args.env}' is not a MuJoCo env; trex_mujoco.py runs HalfCheetah-v5, Hopper-v5, Ant-v5 and other MuJoCo ids"
+            )
+        obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
     if args.num_demos is not None:
         num_train = args.num_demos
     elif args.env in STAGES and 1 <= args.stage <= len(STAGES[args.env]):
         num_train = STAGES[args.env][args.stage - 1]
     else:
-        raise UserError(f"{args.env} has no stage {args.stage} (stages: {STAGES.get(args.env, 'none')}); "
-                        f"choose another --stage or give --num-demos N")
-    demo_path = args.demos or os.path.join(os.path.dirname(os.path.abspath(__file__)), "demos", f"{args.env}.npz")
-    demos = load_demos(demo_path, args.env)
-    if demos[0].obs.shape[1] != obs_dim:
-        raise UserError(f"demo file '{demo_path}' has {demos[0].obs.shape[1]}-d observations, {args.env} has {obs_dim}")
-    if not 2 <= num_train <= len(demos):
-        raise UserError(f"need {num_train} demos, but '{demo_path}' holds {len(demos)}; pass a smaller --num-demos "
-                        f"or stage, or make more with gen_demos_ppo.py --num-checkpoints")
-    too_short = [d.checkpoint for d in demos[:num_train] if len(d.obs) < args.snippet_len]
-    if too_short:
-        raise UserError(f"demos from checkpoints {too_short} are shorter than --snippet-len {args.snippet_len}")
+        raise UserError(
+            f"{args.env} has no stage {args.stage} (stages: {STAGES.get(args.env, 'none')}); "
+            f"choose another --stage or give --num-demos N"
+        )
+    if args.snippet_len < 1:
+        raise UserError(f"--snippet-len must be >= 1, got {args.snippet_len}")
+    if args.ctrl_cost < 0:
+        raise UserError(f"--ctrl-cost must be >= 0, got {args.ctrl_cost}")
     if args.ranking == "noisy" and args.noise_swaps < 1:
         raise UserError("--ranking noisy needs --noise-swaps K >= 1")
+    demos = load_demos(args.demos, args.env)
+    if demos[0].obs.shape[1] != obs_dim:
+        raise UserError(f"demo file '{args.demos}' has {demos[0].obs.shape[1]}-d observations, {args.env} has {obs_dim}")
+    if not 2 <= num_train <= len(demos):
+        raise UserError(
+            f"need {num_train} demos, but '{args.demos}' holds {len(demos)}; pass a smaller --num-demos "
+            f"or stage, or make more with gen_demos_ppo.py --num-checkpoints"
+        )
+    too_short = [d.checkpoint for d in demos[:num_train] if len(d.obs) < args.snippet_len]
+    if args.snippet_mode == "window" and too_short:
+        raise UserError(f"demos from checkpoints {too_short} are shorter than --snippet-len {args.snippet_len}")
+    if args.reward_model is not None:
+        load_reward_model(args.reward_model, args.env, obs_dim)
+    return obs_dim, act_dim, num_train, demos
 
+
+def run(args):
+    t0 = time.time()
+    command = "python " + " ".join(sys.argv)
+    obs_dim, act_dim, num_train, demos = check_inputs(args)
     demo_set = f"s{args.stage}" if args.num_demos is None else f"n{args.num_demos}"
     run_name = args.run_name or f"{args.env}__trex__{demo_set}__{args.ranking}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
@@ -698,11 +989,7 @@ def run(args):
     if not args.resume and os.path.exists(os.path.join(run_dir, "reward_model.pt")):
         raise UserError(f"{run_dir} already holds a run; pass --resume to continue it, or another --run-name")
     os.makedirs(run_dir, exist_ok=True)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)  # the L2-decayed reward nets produce subnormals that slow CPU matmuls ~3x
+    torch.set_flush_denormal(True)  # the L2-decayed reward nets produce subnormals, which slow CPU matmuls
 
     train_demos = demos[:num_train]
     true_returns = np.array([d.true_return for d in train_demos])
@@ -710,51 +997,96 @@ def run(args):
     ranks = np.empty(num_train, np.int64)
     ranks[order] = np.arange(num_train)  # ranks[i] = position of train_demos[i] in the ranking
     correctness = total_order_correctness(order, true_returns)
-    print(f"{args.env}: {num_train} demos (of {len(demos)}), best return {true_returns.max():.1f}, best distance "
-          f"{max(d.distance for d in train_demos):.2f}; ranking '{args.ranking}', total order correctness {correctness:.3f}")
+    best_distance = max(d.distance for d in train_demos)
+    print(
+        f"{args.env}: {num_train} demos (of {len(demos)}), best return {true_returns.max():.1f}, best distance "
+        f"{best_distance:.2f}; ranking '{args.ranking}', total order correctness {correctness:.3f}"
+    )
 
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     reward_path = os.path.join(run_dir, "reward_model.pt")
     reward_source = args.reward_model or (reward_path if args.resume and os.path.exists(reward_path) else None)
     if reward_source is None:
+        # the stacked reward nets run on torch's default threads: every core (OMP_NUM_THREADS limits them)
         ensemble, val_accuracies = learn_reward(train_demos, ranks, obs_dim, args, writer)
         save_reward_model(reward_path, ensemble, args.env, obs_dim)
     else:
         ensemble = load_reward_model(reward_source, args.env, obs_dim)
         print(f"loaded reward ensemble from {reward_source}")
-        obs_flat, lengths, offsets = flatten_demos(train_demos)
-        val_pairs = sample_pairs(lengths, ranks, args.num_val_pairs, args.snippet_len, np.random.default_rng([args.seed, 99]))
-        val_accuracies = [pair_accuracy(ensemble, obs_flat, val_pairs, offsets, args.snippet_len)]
+        obs_flat, lengths, offsets, episodes = flatten_demos(train_demos)
+        val_pairs = sample_pairs(
+            lengths,
+            offsets,
+            episodes,
+            ranks,
+            args.num_val_pairs,
+            args.snippet_len,
+            args.snippet_mode,
+            np.random.default_rng([args.seed, 99]),
+        )
+        val_pairs = [np.broadcast_to(field, (len(ensemble.member_std), len(field))) for field in val_pairs]
+        val_accuracies = pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
         if reward_source != reward_path:
             save_reward_model(reward_path, ensemble, args.env, obs_dim)
-    reward_metrics = evaluate_reward(ensemble, demos, num_train, val_accuracies, run_dir, writer, args.env, args.ranking)
-    heldout_rho = reward_metrics["spearman_heldout"]
-    print(f"reward: val accuracy {reward_metrics['val_accuracy']:.3f} | Spearman all {reward_metrics['spearman_all']:.3f}, "
-          f"held out {'n/a' if heldout_rho is None else f'{heldout_rho:.3f}'} | Pearson all {reward_metrics['pearson_all']:.3f}")
+    reward_metrics = evaluate_reward(
+        ensemble,
+        demos,
+        num_train,
+        val_accuracies,
+        run_dir,
+        writer,
+        args.env,
+        args.ranking,
+        args.seed * 1000 + EVAL_SEED_OFFSET,
+    )
+    m = reward_metrics
+    heldout = "n/a" if m["spearman_heldout"] is None else f"{m['spearman_heldout']:.3f}"
+    print(
+        f"reward: val accuracy {m['val_accuracy']:.3f} | Spearman all {m['spearman_all']:.3f}, held out "
+        f"{heldout} | Pearson all {m['pearson_all']:.3f}"
+        f" | mean r per state: random policy {m['mean_reward_per_state_random']:.2f}, worst demo "
+        f"{m['mean_reward_per_state_worst_demo']:.2f}, best demo {m['mean_reward_per_state_best_demo']:.2f}"
+    )
 
     policy_metrics, total_steps = None, 0
     if not args.reward_only:
-        agent, obs_rms, total_steps = train_ppo(ensemble, ctrl_cost, obs_dim, act_dim, args, run_dir, writer)
+        agent, obs_rms, total_steps = train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer)
         save_policy(os.path.join(run_dir, "policy.pt"), agent, obs_rms, args.env)
         video = os.path.join(run_dir, "videos", "eval.gif") if args.capture_video else None
         if video:
             os.environ.setdefault("MUJOCO_GL", "egl")
-        policy_metrics = evaluate_policy(agent, obs_rms, args.env, args.eval_episodes, args.seed * 1000 + 17, video)
+        policy_metrics = evaluate_policy(
+            agent, obs_rms, args.env, args.eval_episodes, args.seed * 1000 + EVAL_SEED_OFFSET, video
+        )
         writer.add_scalar("eval/mean_distance", policy_metrics["mean_distance"], total_steps)
         writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
-        print(f"policy: distance {policy_metrics['mean_distance']:.2f} +- {policy_metrics['std_distance']:.2f}, "
-              f"return {policy_metrics['mean_return']:.1f} (best demo distance {max(d.distance for d in train_demos):.2f})")
+        print(
+            f"policy: distance {policy_metrics['mean_distance']:.2f} +- {policy_metrics['std_distance']:.2f}, "
+            f"return {policy_metrics['mean_return']:.1f} (best demo distance {best_distance:.2f})"
+        )
 
     results = {
-        "env": args.env, "algo": "trex", "seed": args.seed, "stage": args.stage if args.num_demos is None else None,
-        "num_demos": num_train, "ranking": args.ranking, "noise_swaps": args.noise_swaps,
+        "env": args.env,
+        "algo": "trex",
+        "seed": args.seed,
+        "stage": args.stage if args.num_demos is None else None,
+        "num_demos": num_train,
+        "ranking": args.ranking,
+        "noise_swaps": args.noise_swaps,
         "total_order_correctness": correctness,
-        "demos": {"best_return": float(true_returns.max()), "mean_return": float(true_returns.mean()),
-                  "best_distance": float(max(d.distance for d in train_demos)),
-                  "mean_distance": float(np.mean([d.distance for d in train_demos]))},
-        "reward": reward_metrics, "policy": policy_metrics, "ctrl_cost": ctrl_cost,
-        "total_timesteps": total_steps, "wall_time_s": time.time() - t0, "command": command,
+        "demos": {
+            "best_return": float(true_returns.max()),
+            "mean_return": float(true_returns.mean()),
+            "best_distance": float(best_distance),
+            "mean_distance": float(np.mean([d.distance for d in train_demos])),
+        },
+        "reward": reward_metrics,
+        "policy": policy_metrics,
+        "ctrl_cost": args.ctrl_cost,
+        "total_timesteps": total_steps,
+        "wall_time_s": time.time() - t0,
+        "command": command,
         "args": vars(args),
     }
     save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))

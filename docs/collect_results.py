@@ -1,7 +1,8 @@
 """Copy finished runs into docs/results/ and print their table rows.
 
     python docs/collect_results.py runs/HalfCheetah-v5__trex__s1__gt__1 runs/Hopper-v5__trex__s1__gt__1
-    python docs/collect_results.py runs/BreakoutNoFrameskip-v4__trex__gt__1 --true-reward-run runs/gen_demos__BreakoutNoFrameskip-v4__1
+    python docs/collect_results.py runs/BreakoutNoFrameskip-v4__trex__gt__1 \
+        --true-reward-run runs/gen_demos__BreakoutNoFrameskip-v4__1
 
 For each run: results.json and extrapolation.png (Atari: also attention.png) are copied, and
 learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
@@ -9,6 +10,7 @@ full-game score; beside it the learned return of the training episodes and, with
 the demonstrator's PPO on the true reward). An Atari run whose PPO is still going gets its curve so far
 and a row marked "in progress".
 """
+
 import json
 import os
 import shutil
@@ -22,9 +24,16 @@ import numpy as np  # noqa: E402
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
 # paper Table 5 (forward distance): best demo and T-REX, per (env, stage)
-PAPER = {("HalfCheetah-v5", 1): (12.52, 46.90), ("HalfCheetah-v5", 2): (44.98, 61.56), ("HalfCheetah-v5", 3): (89.87, 143.40),
-         ("Hopper-v5", 1): (3.70, 15.13), ("Hopper-v5", 2): (5.40, 10.10), ("Hopper-v5", 3): (7.95, 15.80),
-         ("Ant-v5", 1): (1.56, 4.93), ("Ant-v5", 2): (54.64, 7.34)}
+PAPER = {
+    ("HalfCheetah-v5", 1): (12.52, 46.90),
+    ("HalfCheetah-v5", 2): (44.98, 61.56),
+    ("HalfCheetah-v5", 3): (89.87, 143.40),
+    ("Hopper-v5", 1): (3.70, 15.13),
+    ("Hopper-v5", 2): (5.40, 10.10),
+    ("Hopper-v5", 3): (7.95, 15.80),
+    ("Ant-v5", 1): (1.56, 4.93),
+    ("Ant-v5", 2): (54.64, 7.34),
+}
 
 
 def smooth(values, window=10):
@@ -44,14 +53,16 @@ def without_replayed(series):
 def plot_learning_curve(events, true_tag, true_label, best_demo, title, path, true_reward_events=None):
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax2 = ax.twinx()
-    curves = [(events, true_tag, ax, dict(c="tab:blue", label=f"T-REX: {true_label}")),
-              (events, "charts/learned_episodic_return", ax2, dict(c="tab:gray", alpha=0.45, lw=0.8, label="T-REX: learned return"))]
+    curves = [
+        (events, true_tag, ax, dict(c="tab:blue", label=f"T-REX: {true_label}")),
+        (events, "charts/learned_episodic_return", ax2, dict(c="tab:gray", alpha=0.45, lw=0.8, label="T-REX: learned return")),
+    ]
     if true_reward_events:
         curves.append((true_reward_events, true_tag, ax, dict(c="tab:green", alpha=0.8, label="PPO on the true score")))
     for source, tag, axis, style in curves:
         series = without_replayed(source.Scalars(tag))
         steps, values = [e.step for e in series], smooth([e.value for e in series])
-        axis.plot(steps[len(steps) - len(values):], values, **style)
+        axis.plot(steps[len(steps) - len(values) :], values, **style)
     ax.axhline(best_demo, c="tab:red", ls="--", label="best demo")
     ax.set_xlabel("PPO steps")
     ax.set_ylabel(true_label)
@@ -82,40 +93,66 @@ def collect_atari(run_dir, out, true_reward_run):
     policy = "not run"
     if "charts/episodic_return" in events.Tags()["scalars"]:
         true_reward_events = EventAccumulator(true_reward_run).Reload() if true_reward_run else None
-        plot_learning_curve(events, "charts/episodic_return", "true game score", r["demos"]["best_return"],
-                            f"{r['env']}, seed {r['seed']}", os.path.join(out, "learning_curve.png"), true_reward_events)
-        print(f"training games, mean per 500k agent steps: T-REX score {', '.join(mean_per_window(events, 'charts/episodic_return'))}"
-              f", learned return {', '.join(mean_per_window(events, 'charts/learned_episodic_return'))}"
-              + (f"; PPO on the true score: score {', '.join(mean_per_window(true_reward_events, 'charts/episodic_return'))}"
-                 if true_reward_events else ""))
+        plot_learning_curve(
+            events,
+            "charts/episodic_return",
+            "true game score",
+            r["demos"]["best_return"],
+            f"{r['env']}, seed {r['seed']}",
+            os.path.join(out, "learning_curve.png"),
+            true_reward_events,
+        )
+        score = ", ".join(mean_per_window(events, "charts/episodic_return"))
+        print(
+            f"training games, mean per 500k agent steps: T-REX score {score}"
+            f", learned return {', '.join(mean_per_window(events, 'charts/learned_episodic_return'))}"
+            + (
+                f"; PPO on the true score: score {', '.join(mean_per_window(true_reward_events, 'charts/episodic_return'))}"
+                if true_reward_events
+                else ""
+            )
+        )
         last = [e.value for e in without_replayed(events.Scalars("charts/episodic_return"))[-50:]]
         policy = f"in progress: {events.Scalars('charts/SPS')[-1].step:,} steps, last 50 training games {np.mean(last):.1f}"
     if p:
         policy = f"{p['mean_return']:.1f} ± {p['std_return']:.1f} (best game {p['best_episode']:g})"
-    spearman = [" / ".join("n/a" if rw[f"spearman_{part}{suffix}"] is None else f"{rw[f'spearman_{part}{suffix}']:.3f}"
-                           for part in ("all", "demos", "heldout")) for suffix in ("", "_per_state")]
-    print(f"| {r['env']} | {r['seed']} | {r['demos']['best_return']:g} | {policy} | {rw['val_accuracy']:.3f} "
-          f"| {spearman[0]} | {spearman[1]} |")
+    spearman = [
+        " / ".join(
+            "n/a" if rw[f"spearman_{part}{suffix}"] is None else f"{rw[f'spearman_{part}{suffix}']:.3f}"
+            for part in ("all", "demos", "heldout")
+        )
+        for suffix in ("", "_per_state")
+    ]
+    print(
+        f"| {r['env']} | {r['seed']} | {r['demos']['best_return']:g} | {policy} | {rw['val_accuracy']:.3f} "
+        f"| {spearman[0]} | {spearman[1]} |"
+    )
 
 
 def main(argv):
     true_reward_run = None
     if "--true-reward-run" in argv:  # Atari: draw PPO on the true reward (gen_demos_ppo.py's run) beside T-REX
         i = argv.index("--true-reward-run")
-        true_reward_run, run_dirs = argv[i + 1], argv[:i] + argv[i + 2:]
+        true_reward_run, run_dirs = argv[i + 1], argv[:i] + argv[i + 2 :]
     else:
         run_dirs = argv
     if any("NoFrameskip" in os.path.basename(os.path.normpath(d)) for d in run_dirs):
-        print("| game | seed | best demo | T-REX score (30 games) | val acc | Spearman of summed r_hat: all / demos / "
-              "held out | the same, mean r_hat per state |")
+        print(
+            "| game | seed | best demo | T-REX score (30 games) | val acc | Spearman of summed r_hat: all / demos / "
+            "held out | the same, mean r_hat per state |"
+        )
         print("|---|---|---|---|---|---|---|")
         for run_dir in run_dirs:
-            out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", os.path.basename(os.path.normpath(run_dir)))
+            out = os.path.join(
+                os.path.dirname(os.path.abspath(__file__)), "results", os.path.basename(os.path.normpath(run_dir))
+            )
             os.makedirs(out, exist_ok=True)
             collect_atari(run_dir, out, true_reward_run)
         return
-    print("| env | stage | seed | best demo distance (ours / paper) | T-REX distance (ours / paper) | ratio to best demo (ours / paper) "
-          "| T-REX true return | val acc | Spearman all / held out |")
+    print(
+        "| env | stage | seed | best demo distance (ours / paper) | T-REX distance (ours / paper) "
+        "| ratio to best demo (ours / paper) | T-REX true return | val acc | Spearman all / held out |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for run_dir in run_dirs:
         name = os.path.basename(os.path.normpath(run_dir))
@@ -124,16 +161,23 @@ def main(argv):
         for f in ("results.json", "extrapolation.png"):
             shutil.copy(os.path.join(run_dir, f), out)
         r = json.load(open(os.path.join(run_dir, "results.json")))
-        plot_learning_curve(EventAccumulator(run_dir).Reload(), "charts/episodic_distance", "forward distance",
-                            r["demos"]["best_distance"], f"{r['env']} stage {r['stage']}, seed {r['seed']}",
-                            os.path.join(out, "learning_curve.png"))
+        plot_learning_curve(
+            EventAccumulator(run_dir).Reload(),
+            "charts/episodic_distance",
+            "forward distance",
+            r["demos"]["best_distance"],
+            f"{r['env']} stage {r['stage']}, seed {r['seed']}",
+            os.path.join(out, "learning_curve.png"),
+        )
         paper_demo, paper_trex = PAPER.get((r["env"], r["stage"]), (float("nan"), float("nan")))
         p, d = r["policy"], r["demos"]
-        print(f"| {r['env']} | {r['stage']} | {r['seed']} | {d['best_distance']:.2f} / {paper_demo:.2f} "
-              f"| {p['mean_distance']:.2f} ± {p['std_distance']:.2f} / {paper_trex:.2f} "
-              f"| {p['mean_distance'] / d['best_distance']:.1f}× / {paper_trex / paper_demo:.1f}× "
-              f"| {p['mean_return']:.0f} (best demo {d['best_return']:.0f}) | {r['reward']['val_accuracy']:.3f} "
-              f"| {r['reward']['spearman_all']:.3f} / {r['reward']['spearman_heldout']:.3f} |")
+        print(
+            f"| {r['env']} | {r['stage']} | {r['seed']} | {d['best_distance']:.2f} / {paper_demo:.2f} "
+            f"| {p['mean_distance']:.2f} ± {p['std_distance']:.2f} / {paper_trex:.2f} "
+            f"| {p['mean_distance'] / d['best_distance']:.1f}× / {paper_trex / paper_demo:.1f}× "
+            f"| {p['mean_return']:.0f} (best demo {d['best_return']:.0f}) | {r['reward']['val_accuracy']:.3f} "
+            f"| {r['reward']['spearman_all']:.3f} / {r['reward']['spearman_heldout']:.3f} |"
+        )
 
 
 if __name__ == "__main__":

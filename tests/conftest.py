@@ -9,8 +9,9 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def run_script(script, *args, cwd):
     """Run one of the repository's scripts as a user would; returns the CompletedProcess."""
-    return subprocess.run([sys.executable, os.path.join(REPO, script), *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, os.path.join(REPO, script), *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
 
 
 @pytest.fixture(scope="session")
@@ -18,8 +19,22 @@ def tiny_demo_file(tmp_path_factory):
     """A small HalfCheetah demo file made by gen_demos_ppo.py itself (12 checkpoints, short PPO)."""
     workdir = tmp_path_factory.mktemp("gen")
     path = workdir / "tiny.npz"
-    result = run_script("gen_demos_ppo.py", "--env", "HalfCheetah-v5", "--checkpoint-every", "1", "--num-checkpoints",
-                        "12", "--num-steps", "256", "--num-minibatches", "4", "--out", str(path), cwd=workdir)
+    result = run_script(
+        "gen_demos_ppo.py",
+        "--env",
+        "HalfCheetah-v5",
+        "--checkpoint-every",
+        "1",
+        "--num-checkpoints",
+        "12",
+        "--num-steps",
+        "256",
+        "--num-minibatches",
+        "4",
+        "--out",
+        str(path),
+        cwd=workdir,
+    )
     assert result.returncode == 0, result.stderr
     return path
 
@@ -29,8 +44,25 @@ def tiny_atari_demos(tmp_path_factory):
     """A small Breakout demo file (replay form) made by gen_demos_ppo.py: 3 demos, 2 extrapolation games."""
     workdir = tmp_path_factory.mktemp("gen_atari")
     path = workdir / "breakout.npz"
-    result = run_script("gen_demos_ppo.py", "--env", "BreakoutNoFrameskip-v4", "--demo-updates", "1", "2", "3",
-                        "--extrapolation-updates", "4", "--extrapolation-episodes", "2", "--num-envs", "2",
-                        "--num-steps", "32", "--out", str(path), cwd=workdir)
+    result = run_script(
+        "gen_demos_ppo.py",
+        "--env",
+        "BreakoutNoFrameskip-v4",
+        "--demo-updates",
+        "1",
+        "2",
+        "3",
+        "--extrapolation-updates",
+        "4",
+        "--extrapolation-episodes",
+        "2",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "32",
+        "--out",
+        str(path),
+        cwd=workdir,
+    )
     assert result.returncode == 0, result.stderr
     return path

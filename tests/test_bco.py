@@ -1,8 +1,12 @@
 import json
 import os
+import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
+import torch
 
 from conftest import REPO, run_script
 
@@ -32,24 +36,70 @@ def test_inverse_model_beats_chance_and_demo_actions_are_not_used(tmp_path):
     assert round_real["idm_demo_mse"] != round_scrambled["idm_demo_mse"]
     assert real["algo"] == "bco" and real["num_demos"] == 9 and real["demos"]["best_distance"] == pytest.approx(3.97, abs=0.01)
     assert set(real["policy"]) >= {"episodes", "mean_return", "std_return", "mean_distance", "std_distance"}
+    assert real["policy"]["episodes"] == 2 and len(real["policy"]["distances"]) == 2
+    assert real["args"]["demos"] == HOPPER  # the shipped demo file is the default
+    policy = torch.load(tmp_path / "runs" / "real" / "policy.pt", weights_only=False)
+    assert set(policy) == {"env", "agent", "obs_rms", "idm"} and policy["env"] == "Hopper-v5"
+    assert policy["obs_rms"]["mean"].shape == policy["obs_rms"]["std"].shape == (11,)
+    assert policy["agent"]["net.4.weight"].shape == (2 * 3, 256)  # mean and log-std of Hopper's 3 actions
 
 
 def test_tiny_atari_run_with_a_post_demonstration_round(tiny_atari_demos, tmp_path):
     # 2 BC steps keep the policy near uniform, so that it presses FIRE and the evaluation game ends soon
-    results = _bco(tmp_path, "atari", "--env", "BreakoutNoFrameskip-v4", "--demos", str(tiny_atari_demos),
-                   "--pre-steps", "600", "--idm-steps", "60", "--bc-steps", "2", "--eval-episodes", "1",
-                   "--alpha", "0.5", "--iterations", "1")
+    results = _bco(
+        tmp_path,
+        "atari",
+        "--env",
+        "BreakoutNoFrameskip-v4",
+        "--demos",
+        str(tiny_atari_demos),
+        "--pre-steps",
+        "600",
+        "--idm-steps",
+        "60",
+        "--bc-steps",
+        "2",
+        "--eval-episodes",
+        "1",
+        "--alpha",
+        "0.5",
+        "--iterations",
+        "1",
+    )
     assert results["algo"] == "bco" and results["num_demos"] == 3 and len(results["inverse_model"]) == 2
     assert results["total_timesteps"] == 900 and "best_episode" in results["policy"]
-    assert 0 <= results["inverse_model"][0]["idm_demo_accuracy"] <= 1
+    assert results["policy"]["episodes"] == 1 and len(results["policy"]["returns"]) == 1
+    assert all("idm_demo_accuracy" in r and "idm_heldout_accuracy" in r for r in results["inverse_model"])
+    policy = torch.load(tmp_path / "runs" / "atari" / "policy.pt", weights_only=False)
+    assert set(policy) == {"env", "agent", "obs_rms", "idm"} and policy["obs_rms"] is None
 
 
-@pytest.mark.parametrize("args, expected", [
-    (["--demos", "nope.npz"], "demo file 'nope.npz' not found"),
-    (["--env", "Hopper-v5", "--demos", os.path.join(REPO, "demos", "HalfCheetah-v5.npz")], "made for HalfCheetah-v5"),
-    (["--env", "Hopper-v5", "--stage", "4"], "has no stage 4"),
-    (["--env", "Walker3d-v9"], "unknown env"),
-])
+@pytest.mark.parametrize("env, episodes", [("Hopper-v5", "5"), ("BreakoutNoFrameskip-v4", "30")])
+def test_help_shows_the_env_defaults(env, episodes):
+    result = subprocess.run(
+        [sys.executable, os.path.join(REPO, "bco.py"), "--env", env, "--help"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "COLUMNS": "400"},
+    )
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert re.search(rf"\(default: {episodes}\)\s*│", next(line for line in lines if "--eval-episodes INT" in line))
+    demos = os.path.join(REPO, "demos", f"{env}.npz")
+    assert f"(default: {demos})" in next(line for line in lines if "--demos STR" in line)
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--demos", "nope.npz"], "demo file 'nope.npz' not found"),
+        (["--env", "Hopper-v5", "--demos", os.path.join(REPO, "demos", "HalfCheetah-v5.npz")], "made for HalfCheetah-v5"),
+        (["--env", "Hopper-v5", "--stage", "4"], "has no stage 4"),
+        (["--env", "Walker3d-v9"], "unknown env"),
+        (["--env", "Hopper-v5", "--eval-episodes", "0"], "--eval-episodes must be at least 1"),
+    ],
+)
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
     result = run_script("bco.py", *args, "--run-name", "bad", cwd=tmp_path)
     assert result.returncode != 0

@@ -41,14 +41,19 @@ def test_discriminator_separates_demos_from_a_random_policy(reg):
     torch.manual_seed(0)
     disc = gail.Discriminator(False, obs.shape[1], actions.shape[1], obs.mean(0), obs.std(0) + 1e-6)
     optimizer = torch.optim.Adam(disc.parameters(), lr=3e-4)
-    args = gail.Args(disc_reg=reg, disc_reg_coef=1e-3 if reg == "entropy" else 10.0)
+    args = gail.Args(disc_reg=reg)  # default weights: entropy 1e-3, gp 10
     rng = np.random.default_rng(0)
     train_e, test_e = np.split(rng.permutation(len(obs)), [len(obs) // 2])
     train_p, test_p = np.split(rng.permutation(len(random_obs)), [len(random_obs) // 2])
     for _ in range(600):
         e, p = rng.choice(train_e, 128), rng.choice(train_p, 128)
-        gail.disc_step(disc, optimizer, (torch.as_tensor(obs[e]), torch.as_tensor(actions[e])),
-                       (torch.as_tensor(random_obs[p]), torch.as_tensor(random_act[p])), args)
+        gail.disc_step(
+            disc,
+            optimizer,
+            (torch.as_tensor(obs[e]), torch.as_tensor(actions[e])),
+            (torch.as_tensor(random_obs[p]), torch.as_tensor(random_act[p])),
+            args,
+        )
     with torch.no_grad():
         acc_e = (disc(torch.as_tensor(obs[test_e]), torch.as_tensor(actions[test_e])) > 0).float().mean().item()
         acc_p = (disc(torch.as_tensor(random_obs[test_p]), torch.as_tensor(random_act[test_p])) < 0).float().mean().item()
@@ -58,36 +63,124 @@ def test_discriminator_separates_demos_from_a_random_policy(reg):
 
 
 def test_tiny_mujoco_run(tmp_path):
-    result = run_script("gail.py", "--env", "Hopper-v5", "--total-timesteps", "2048", "--num-steps", "512",
-                        "--disc-warmup", "10", "--eval-episodes", "2", "--run-name", "tiny", cwd=tmp_path)
+    result = run_script(
+        "gail.py",
+        "--env",
+        "Hopper-v5",
+        "--total-timesteps",
+        "2048",
+        "--num-steps",
+        "512",
+        "--disc-warmup",
+        "10",
+        "--eval-episodes",
+        "2",
+        "--run-name",
+        "tiny",
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr
     results = json.loads((tmp_path / "runs" / "tiny" / "results.json").read_text())
     assert results["algo"] == "gail" and results["num_demos"] == 9 and results["total_timesteps"] == 2048
     assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "mean_distance", "std_distance"}
-    assert (tmp_path / "runs" / "tiny" / "gail_checkpoint.pt").exists()
+    assert results["policy"]["episodes"] == 2 and len(results["policy"]["distances"]) == 2
+    saved = torch.load(tmp_path / "runs" / "tiny" / "policy.pt", weights_only=False)
+    assert set(saved) == {"env", "agent", "obs_rms"} and saved["env"] == "Hopper-v5" and saved["obs_rms"] is not None
+    checkpoint = torch.load(tmp_path / "runs" / "tiny" / "checkpoint.pt", weights_only=False)
+    assert checkpoint["iteration"] == 4 and checkpoint["global_step"] == 2048
+    # --resume continues from checkpoint.pt: 2 more iterations of 512 steps to 3072
+    resumed = run_script(
+        "gail.py",
+        "--env",
+        "Hopper-v5",
+        "--total-timesteps",
+        "3072",
+        "--num-steps",
+        "512",
+        "--disc-warmup",
+        "10",
+        "--eval-episodes",
+        "1",
+        "--run-name",
+        "tiny",
+        "--resume",
+        cwd=tmp_path,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resumed at iteration 5 (step 2,048)" in resumed.stdout
+    assert json.loads((tmp_path / "runs" / "tiny" / "results.json").read_text())["total_timesteps"] == 3072
+    assert torch.load(tmp_path / "runs" / "tiny" / "checkpoint.pt", weights_only=False)["iteration"] == 6
 
 
 def test_tiny_atari_run_on_games_of_one_checkpoint(tiny_atari_demos, tmp_path):
     checkpoint = tiny_atari_demos.parent / "runs" / "gen_demos__BreakoutNoFrameskip-v4__1" / "checkpoints" / "update_00003.pt"
-    made = run_script("gen_demos_ppo.py", "--env", "BreakoutNoFrameskip-v4", "--rollout-from", str(checkpoint),
-                      "--rollout-episodes", "2", "--out", str(tmp_path / "gail.npz"), cwd=tmp_path)
+    made = run_script(
+        "gen_demos_ppo.py",
+        "--env",
+        "BreakoutNoFrameskip-v4",
+        "--rollout-from",
+        str(checkpoint),
+        "--rollout-episodes",
+        "2",
+        "--out",
+        str(tmp_path / "gail.npz"),
+        cwd=tmp_path,
+    )
     assert made.returncode == 0, made.stderr
     with np.load(tmp_path / "gail.npz") as f:
         assert f["episode_name"].tolist() == ["00003_g0", "00003_g1"] and set(f["episode_checkpoint"]) == {3}
-    result = run_script("gail.py", "--env", "BreakoutNoFrameskip-v4", "--demos", str(tmp_path / "gail.npz"),
-                        "--total-timesteps", "256", "--num-envs", "2", "--num-steps", "128", "--disc-warmup", "3",
-                        "--eval-episodes", "1", "--run-name", "atari", cwd=tmp_path)
+    result = run_script(
+        "gail.py",
+        "--env",
+        "BreakoutNoFrameskip-v4",
+        "--demos",
+        str(tmp_path / "gail.npz"),
+        "--total-timesteps",
+        "256",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "128",
+        "--disc-warmup",
+        "3",
+        "--eval-episodes",
+        "1",
+        "--run-name",
+        "atari",
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr
     results = json.loads((tmp_path / "runs" / "atari" / "results.json").read_text())
     assert results["algo"] == "gail" and results["num_demos"] == 2 and "best_episode" in results["policy"]
+    assert results["total_timesteps"] == 256 and results["stage"] is None
+    saved = torch.load(tmp_path / "runs" / "atari" / "policy.pt", weights_only=False)
+    assert set(saved) == {"env", "agent", "obs_rms"} and saved["obs_rms"] is None  # Atari agents have no obs_rms
+    assert (tmp_path / "runs" / "atari" / "checkpoint.pt").exists()
 
 
-@pytest.mark.parametrize("args, expected", [
-    (["--demos", "nope.npz"], "demo file 'nope.npz' not found"),
-    (["--env", "Hopper-v5", "--demos", HALFCHEETAH], "made for HalfCheetah-v5"),
-    (["--env", "Hopper-v5", "--stage", "4"], "has no stage 4"),
-    (["--env", "Walker3d-v9"], "unknown env"),
-])
+def test_env_dependent_defaults_are_filled_before_parsing():
+    assert gail.env_from_argv(["--seed", "2", "--env", "Hopper-v5"], "HalfCheetah-v5") == "Hopper-v5"
+    assert gail.env_from_argv(["--env-id=BreakoutNoFrameskip-v4"], "HalfCheetah-v5") == "BreakoutNoFrameskip-v4"
+    assert gail.env_from_argv(["--seed", "2"], "HalfCheetah-v5") == "HalfCheetah-v5"
+    atari = gail.env_defaults("BreakoutNoFrameskip-v4")
+    assert atari["demos"].endswith(os.path.join("demos", "BreakoutNoFrameskip-v4_gail.npz"))
+    assert (atari["num_envs"], atari["num_steps"], atari["clip_coef"], atari["eval_episodes"]) == (9, 128, 0.1, 30)
+    mujoco = gail.env_defaults("Hopper-v5")
+    assert mujoco == {"demos": os.path.join(REPO, "demos", "Hopper-v5.npz")}  # the Args defaults are MuJoCo's
+    args = gail.Args()
+    assert (args.num_envs, args.num_steps, args.clip_coef, args.eval_episodes) == (1, 2048, 0.2, 5)
+    assert gail.env_defaults("Walker3d-v9") == {}  # run() reports the unknown env
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--demos", "nope.npz"], "demo file 'nope.npz' not found"),
+        (["--env", "Hopper-v5", "--demos", HALFCHEETAH], "made for HalfCheetah-v5"),
+        (["--env", "Hopper-v5", "--stage", "4"], "has no stage 4"),
+        (["--env", "Walker3d-v9"], "unknown env"),
+    ],
+)
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
     result = run_script("gail.py", *args, "--run-name", "bad", cwd=tmp_path)
     assert result.returncode != 0
@@ -97,7 +190,13 @@ def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
 
 
 def test_atari_gail_needs_the_demo_actions(tmp_path):
-    np.savez(tmp_path / "frames.npz", frames=np.zeros((10, 84, 84), np.uint8), episode_ptr=[0, 10],
-             episode_return=[1.0], episode_name=["x"], meta=json.dumps({"env_id": "BreakoutNoFrameskip-v4"}))
+    np.savez(
+        tmp_path / "frames.npz",
+        frames=np.zeros((10, 84, 84), np.uint8),
+        episode_ptr=[0, 10],
+        episode_return=[1.0],
+        episode_name=["x"],
+        meta=json.dumps({"env_id": "BreakoutNoFrameskip-v4"}),
+    )
     with pytest.raises(gail.UserError, match="GAIL needs the demo actions"):
         gail.load_atari_demos(str(tmp_path / "frames.npz"), "BreakoutNoFrameskip-v4")

@@ -1,10 +1,35 @@
 import json
+import os
+import re
+import subprocess
+import sys
 
 import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from conftest import run_script
+from conftest import REPO, run_script
 
 TINY_PPO = ["--env", "Hopper-v5", "--num-steps", "256", "--num-minibatches", "4", "--min-demo-steps", "300"]
+CLEANRL_TAGS = {
+    "charts/learning_rate",
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/entropy",
+    "losses/old_approx_kl",
+    "losses/approx_kl",
+    "losses/clipfrac",
+    "losses/explained_variance",
+    "charts/SPS",
+    "charts/episodic_return",
+}
+
+
+def scalars(run_dir):
+    events = EventAccumulator(str(run_dir))
+    events.Reload()
+    return {tag: [e.value for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
 
 
 def test_demo_file_layout(tiny_demo_file):
@@ -17,24 +42,132 @@ def test_demo_file_layout(tiny_demo_file):
         assert f["obs"].shape == (traj_ptr[-1], 17) and f["actions"].shape == (traj_ptr[-1], 6)
         assert f["obs"].dtype == np.float32 and np.abs(f["actions"]).max() <= 1.0
         assert np.all(np.diff(traj_ptr) >= 1000)  # full episodes until >= 1000 steps
-        np.testing.assert_allclose(np.add.reduceat(f["rewards"].astype(np.float64), traj_ptr[:-1]), f["traj_return"], rtol=1e-4)
+        np.testing.assert_allclose(
+            np.add.reduceat(f["rewards"].astype(np.float64), traj_ptr[:-1]), f["traj_return"], rtol=1e-4
+        )
         np.testing.assert_allclose(f["x_position"][traj_ptr[1:] - 1], f["traj_distance"], rtol=1e-5)
         assert set(traj_ptr) <= set(ep_ptr)
 
 
+def test_mujoco_run_folder_checkpoints_and_cleanrl_tags(tiny_demo_file):
+    run_dir = tiny_demo_file.parent / "runs" / "gen_demos__HalfCheetah-v5__1"
+    assert (run_dir / "checkpoint.pt").exists() and not (run_dir / "resume.pt").exists()
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert state["update"] == 12 and state["checkpoints"] == list(range(1, 13)) and len(state["trajectories"]) == 12
+    snapshot = torch.load(run_dir / "checkpoints" / "update_00012.pt", weights_only=False)
+    assert set(snapshot) >= {"env", "agent", "obs_rms"} and snapshot["env"] == "HalfCheetah-v5"
+    assert snapshot["obs_rms"]["mean"].shape == (17,)
+    values = scalars(run_dir)
+    assert CLEANRL_TAGS | {"charts/episodic_length", "charts/episodic_distance"} <= set(values)
+    assert all(len(values[tag]) == 12 for tag in ("losses/old_approx_kl", "losses/clipfrac", "losses/explained_variance"))
+    # the learning rate anneals linearly from 3e-4 to 3e-4 / 12 over the 12 updates
+    np.testing.assert_allclose(values["charts/learning_rate"], 3e-4 * (1 - np.arange(12) / 12), rtol=1e-6)
+
+
 def test_seed_reproduces_and_schedule_does_not_change_training(tmp_path):
-    """The rollouts use their own env and RNG: every 1st or every 2nd update, the same demos come out."""
-    dense = run_script("gen_demos_ppo.py", *TINY_PPO, "--checkpoint-every", "1", "--num-checkpoints", "4",
-                       "--out", str(tmp_path / "dense.npz"), cwd=tmp_path)
-    sparse = run_script("gen_demos_ppo.py", *TINY_PPO, "--checkpoint-every", "2", "--num-checkpoints", "2",
-                        "--out", str(tmp_path / "sparse.npz"), cwd=tmp_path)
+    """The rollouts use their own env and RNG: every 1st update, or every 2nd plus update 1
+    (--checkpoint-update-1), the same demos come out."""
+    dense = run_script(
+        "gen_demos_ppo.py",
+        *TINY_PPO,
+        "--checkpoint-every",
+        "1",
+        "--num-checkpoints",
+        "4",
+        "--out",
+        str(tmp_path / "dense.npz"),
+        cwd=tmp_path,
+    )
+    sparse = run_script(
+        "gen_demos_ppo.py",
+        *TINY_PPO,
+        "--checkpoint-every",
+        "2",
+        "--num-checkpoints",
+        "2",
+        "--checkpoint-update-1",
+        "--out",
+        str(tmp_path / "sparse.npz"),
+        cwd=tmp_path,
+    )
     assert dense.returncode == 0 and sparse.returncode == 0, dense.stderr + sparse.stderr
     with np.load(tmp_path / "dense.npz") as d, np.load(tmp_path / "sparse.npz") as s:
-        assert d["traj_checkpoint"].tolist() == [1, 2, 3, 4] and s["traj_checkpoint"].tolist() == [2, 4]
-        keep = np.concatenate([np.arange(d["traj_ptr"][i], d["traj_ptr"][i + 1]) for i in (1, 3)])
+        assert d["traj_checkpoint"].tolist() == [1, 2, 3, 4] and s["traj_checkpoint"].tolist() == [1, 2, 4]
+        assert json.loads(str(s["meta"]))["checkpoint_update_1"] is True
+        keep = np.concatenate([np.arange(d["traj_ptr"][i], d["traj_ptr"][i + 1]) for i in (0, 1, 3)])
         np.testing.assert_array_equal(d["obs"][keep], s["obs"])
-        np.testing.assert_array_equal(d["traj_return"][[1, 3]], s["traj_return"])
+        np.testing.assert_array_equal(d["traj_return"][[0, 1, 3]], s["traj_return"])
         assert len(d["episode_ptr"]) > len(d["traj_ptr"])  # early Hopper policies fall: several episodes per demo
+
+
+def test_atari_demo_file_snapshots_and_cleanrl_tags(tiny_atari_demos):
+    """--demo-updates 1 2 3 --extrapolation-updates 4 --extrapolation-episodes 2 (conftest)."""
+    with np.load(tiny_atari_demos, allow_pickle=False) as f:
+        meta = json.loads(str(f["meta"]))
+        assert meta["form"] == "replay" and meta["demo_updates"] == [1, 2, 3] and meta["extrapolation_updates"] == [4]
+        assert f["episode_checkpoint"].tolist() == [1, 2, 3, 4, 4]
+        assert f["episode_name"].tolist() == ["00001", "00002", "00003", "00004", "00004_1"]
+        assert f["episode_extrapolation"].tolist() == [False, False, False, True, True]
+        assert f["episode_length"].tolist() == np.diff(f["episode_ptr"]).tolist()
+    run_dir = tiny_atari_demos.parent / "runs" / "gen_demos__BreakoutNoFrameskip-v4__1"
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    assert state["update"] == 4 and len(state["episodes"]) == 5
+    snapshot = torch.load(run_dir / "checkpoints" / "update_00003.pt", weights_only=False)
+    assert snapshot["env"] == "BreakoutNoFrameskip-v4" and snapshot["obs_rms"] is None and snapshot["update"] == 3
+    values = scalars(run_dir)
+    assert CLEANRL_TAGS - {"charts/episodic_return"} <= set(values)  # 2 envs x 128 steps may end no game
+    assert len(values["losses/clipfrac"]) == 4
+    np.testing.assert_allclose(values["charts/learning_rate"], 2.5e-4 * (1 - np.arange(4) / 4), rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "env, expected",
+    [
+        (
+            "Hopper-v5",
+            {
+                "num-envs": "1",
+                "num-steps": "2048",
+                "learning-rate": "0.0003",
+                "clip-coef": "0.2",
+                "checkpoint-every": "5",
+                "num-checkpoints": "40",
+            },
+        ),
+        ("Ant-v5", {"checkpoint-every": "10", "num-checkpoints": "48"}),
+        (
+            "BreakoutNoFrameskip-v4",
+            {
+                "num-envs": "9",
+                "num-steps": "128",
+                "learning-rate": "0.00025",
+                "clip-coef": "0.1",
+                "ent-coef": "0.01",
+                "num-minibatches": "4",
+                "update-epochs": "4",
+            },
+        ),
+        ("SeaquestNoFrameskip-v4", {"demo-updates": "10 15 20 25 30 35 40 45 50 55 60 65"}),
+    ],
+)
+def test_help_shows_the_env_defaults(env, expected):
+    result = subprocess.run(
+        [sys.executable, os.path.join(REPO, "gen_demos_ppo.py"), "--env", env, "--help"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "COLUMNS": "400"},
+    )
+    assert result.returncode == 0, result.stderr
+    # one entry per option ("--name TYPE  doc (default: X)", over one or two lines); the last default is tyro's
+    text = " ".join(line.strip("│ ") for line in result.stdout.splitlines())
+    entries = re.split(r"\s(?=--[a-z0-9-]+ [A-Z\[{])", text)
+    defaults = {
+        e.split()[0][2:]: re.findall(r"\(default: ([^)]*)\)", e)[-1]
+        for e in entries
+        if e.startswith("--") and "(default: " in e
+    }
+    assert {option: defaults[option] for option in expected} == expected
 
 
 def test_unknown_env_is_one_line_error(tmp_path):
@@ -48,6 +181,7 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path):
     common = [*TINY_PPO, "--checkpoint-every", "2", "--run-name", "g", "--out", str(tmp_path / "d.npz")]
     first = run_script("gen_demos_ppo.py", *common, "--num-checkpoints", "2", cwd=tmp_path)
     assert first.returncode == 0, first.stderr
+    assert (tmp_path / "runs" / "g" / "checkpoint.pt").exists()
     with np.load(tmp_path / "d.npz") as f:
         first_obs, first_ptr = f["obs"], f["traj_ptr"]
     resumed = run_script("gen_demos_ppo.py", *common, "--num-checkpoints", "3", "--resume", cwd=tmp_path)
@@ -57,4 +191,4 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path):
         assert f["traj_checkpoint"].tolist() == [2, 4, 6]
         np.testing.assert_array_equal(f["obs"][: first_ptr[-1]], first_obs)
     missing = run_script("gen_demos_ppo.py", *TINY_PPO, "--run-name", "nope", "--resume", cwd=tmp_path)
-    assert missing.returncode != 0 and "no checkpoint" in missing.stderr
+    assert missing.returncode != 0 and "no checkpoint runs/nope/checkpoint.pt" in missing.stderr

@@ -1,15 +1,18 @@
 import csv
 import json
 import os
+import re
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import trex_atari as ta
 from conftest import REPO, run_script
 
-# the authors' files (SPEC §4) live beside the checkout, never in it; TREX_REFERENCE_DIR points elsewhere
+# the authors' published reward nets and human labels (github.com/hiwonjoon/ICML2019-TREX, MIT), shipped in the repo
 REFERENCE = os.path.join(REPO, "reference", "icml2019_trex")
 AUTHORS_PARAMS = os.path.join(REFERENCE, "breakout_progress_masking.params")
 HUMAN_LABELS = os.path.join(REFERENCE, "breakout_human_rankings.csv")
@@ -21,17 +24,51 @@ def _args(**kw):
     return ta.Args(**kw)
 
 
-# ---- preprocessing (SPEC §3) ----
-def test_masking_table_is_specs():
-    assert ta.MASKS == {"Breakout": (10, 0), "Pong": (10, 0), "SpaceInvaders": (10, 0), "MontezumaRevenge": (10, 0),
-                        "BeamRider": (16, 11), "Enduro": (0, 14), "Hero": (0, 30), "Qbert": (12, 0),
-                        "Seaquest": (12, 16), "MsPacman": (0, 15), "VideoPinball": (15, 0)}
+# ---- preprocessing (paper §5.2 "Experimental Setup", App. D: score and lives masked) ----
+def _breakout_stacks(*ram_edits):
+    """Real Breakout stacks of the same 4 frames of one game, one per dict of console RAM edits made just before
+    them (77: score, BCD; 57: lives; 101: the ball's height): all else on screen is the same."""
+    env = ta.WarpFrame(gym.make(ENV))
+    env.reset(seed=0)
+    for action in [1] * 5 + [0] * 30:  # serve, then let the ball fly
+        env.step(action)
+    ale = env.unwrapped.ale
+    state = ale.cloneState()
+    stacks = []
+    for ram in ram_edits:
+        ale.restoreState(state)
+        for address, value in ram.items():
+            ale.setRAM(address, value)
+        stacks.append(np.stack([env.step(0)[0] for _ in range(4)]))
+    env.close()
+    return np.stack(stacks)
+
+
+def test_mask_hides_the_score_and_lives_of_real_breakout_frames_and_nothing_else():
+    # as played; score 12 and 2 lives instead of 0 and 5; the ball moved up to just under the top wall
+    stacks = _breakout_stacks({}, {77: 0x12, 57: 2}, {101: 20})
+    plain, scored, ball_high = stacks
+    top, bottom = ta.MASKS["Breakout"]
+    score_rows = np.flatnonzero((plain != scored).any((0, 2)))
+    assert len(score_rows) and score_rows.max() < top  # the new score and lives show, inside the masked rows
+    ball_rows = np.flatnonzero((plain != ball_high).any((0, 2)))
+    assert len(ball_rows) and ball_rows.min() >= top  # the ball, even at its highest, outside them
+    x = ta.preprocess(stacks, ta.MASKS["Breakout"], "cpu")
+    assert torch.equal(x[0], x[1]) and not torch.equal(x[0], x[2])
+    assert torch.equal(x[:, :, top:], torch.as_tensor(stacks[:, :, top:]).float() / 255.0)  # the game itself untouched
+    torch.manual_seed(0)
+    net = ta.RewardNet()
+    with torch.no_grad():
+        masked = net(x)
+        unmasked = net(ta.preprocess(stacks, (0, 0), "cpu"))
+    assert masked[0] == masked[1] and unmasked[0] != unmasked[1]  # r_hat cannot read the score, unless unmasked
+    assert masked[0] != masked[2]  # but sees the ball
 
 
 def test_preprocess_scales_and_zeroes_the_masked_rows_of_all_frames():
     stacks = np.random.default_rng(0).integers(1, 256, (3, 4, 84, 84), dtype=np.uint8)
     x = ta.preprocess(stacks, ta.MASKS["Seaquest"], "cpu").numpy()
-    assert np.all(x[:, :, :12] == 0) and np.all(x[:, :, 84 - 16:] == 0)
+    assert np.all(x[:, :, :12] == 0) and np.all(x[:, :, 84 - 16 :] == 0)
     np.testing.assert_allclose(x[:, :, 12:68], stacks[:, :, 12:68] / 255.0, rtol=1e-6)
 
 
@@ -47,10 +84,12 @@ def test_stack_indices_pad_with_the_first_frame():
     assert ta.stack_indices([0, 2, 7]).tolist() == [[0, 0, 0, 0], [0, 0, 1, 2], [4, 5, 6, 7]]
 
 
-# ---- pair sampler (paper App. E; SPEC §3) ----
+# ---- pair sampler (paper §5.2 progress prior; App. D Enduro) ----
 def _fake_demos(scores, lengths):
-    return [ta.Demo(f"{50 * (i + 1):05d}", float(s), np.zeros((n, 84, 84), np.uint8), False)
-            for i, (s, n) in enumerate(zip(scores, lengths))]
+    return [
+        ta.Demo(f"{50 * (i + 1):05d}", float(s), np.zeros((n, 84, 84), np.uint8), False)
+        for i, (s, n) in enumerate(zip(scores, lengths))
+    ]
 
 
 def test_sampler_invariants_progress_prior_lengths_labels():
@@ -72,8 +111,7 @@ def test_sampler_invariants_progress_prior_lengths_labels():
 def test_enduro_sampler_uses_whole_downsampled_trajectories():
     demos = _fake_demos([1, 3, 8], [900, 1000, 1200])
     lengths = np.array([len(d.frames) for d in demos])
-    a, b, labels = ta.sample_pairs(lengths, ta.ranked_pairs_by_score(demos), 500, _args(), True,
-                                   np.random.default_rng(0))
+    a, b, labels = ta.sample_pairs(lengths, ta.ranked_pairs_by_score(demos), 500, _args(), True, np.random.default_rng(0))
     assert set(a[:, 3]) == {3, 4, 5, 6} and np.all(a[:, 3] == b[:, 3])  # one shared stride
     assert set(a[:, 1]) == set(range(6))  # crops 0..5, each side on its own
     for demo, start, count, stride in np.concatenate([a, b]):
@@ -86,7 +124,7 @@ def test_loss_is_bradley_terry_cross_entropy():
     assert ta.trex_loss(ra, rb, torch.tensor([1, 0])).item() == pytest.approx(expected, rel=1e-6)
 
 
-# ---- human preferences (SPEC §4, §6) ----
+# ---- human preferences (paper §5.3 and App. F "Human rankings": the authors' Mechanical Turk labels) ----
 @pytest.mark.skipif(not os.path.exists(HUMAN_LABELS), reason="reference label file absent")
 def test_reference_preferences_parse_with_their_labels():
     demos = _fake_demos(range(12), [200] * 12)
@@ -100,12 +138,15 @@ def test_reference_preferences_parse_with_their_labels():
     assert all((row["label"] == "1") == p for row, p in zip(rows, prefers_b))
 
 
-@pytest.mark.parametrize("content, expected", [
-    ("A,B,label\n00050,00100,2\n", "line 2: expected A,B,label with label 0 or 1"),
-    ("A,B,label\n00050\n", "line 2"),
-    ("A,B,label\n00050,00999,1\n", "demo '00999' is not in the demo file"),
-    ("X,Y,Z\n", "line 1: expected a header"),
-])
+@pytest.mark.parametrize(
+    "content, expected",
+    [
+        ("A,B,label\n00050,00100,2\n", "line 2: expected A,B,label with label 0 or 1"),
+        ("A,B,label\n00050\n", "line 2"),
+        ("A,B,label\n00050,00999,1\n", "demo '00999' is not in the demo file"),
+        ("X,Y,Z\n", "line 1: expected a header"),
+    ],
+)
 def test_bad_preferences_are_one_clear_error(tmp_path, content, expected):
     path = tmp_path / "labels.csv"
     path.write_text(content)
@@ -113,7 +154,14 @@ def test_bad_preferences_are_one_clear_error(tmp_path, content, expected):
         ta.read_preferences(str(path), _fake_demos([0, 1], [100, 100]))
 
 
-# ---- the authors' published reward (SPEC §4) ----
+def test_preferences_saved_by_a_spreadsheet_with_a_bom_are_read(tmp_path):
+    path = tmp_path / "labels.csv"
+    path.write_bytes("A,B,label,scoreA,scoreB\r\n00050,00100,1,0,1\r\n00100,00050,0,1,0\r\n".encode("utf-8-sig"))
+    assert path.read_bytes().startswith(b"\xef\xbb\xbf")
+    assert ta.read_preferences(str(path), _fake_demos([0, 1], [100, 100])) == [(0, 1), (0, 1)]
+
+
+# ---- the authors' published reward (their Breakout reward net, trained as in paper §5.2) ----
 @pytest.mark.skipif(not os.path.exists(AUTHORS_PARAMS), reason="reference reward file absent")
 def test_authors_reward_loads_strictly(tmp_path):
     net = ta.load_reward_model(AUTHORS_PARAMS, ENV, "cpu")
@@ -128,6 +176,7 @@ def test_authors_reward_loads_strictly(tmp_path):
 def test_per_state_ranking_is_free_of_the_constant_that_pairs_leave_open(tmp_path):
     """Two rewards that differ by a constant train identically on equal-length pairs. On games that get
     longer as they score more, the summed return flips with the constant's sign; the mean per state not."""
+
     class BrightnessPlus(torch.nn.Module):
         def __init__(self, c):
             super().__init__()
@@ -140,8 +189,9 @@ def test_per_state_ranking_is_free_of_the_constant_that_pairs_leave_open(tmp_pat
     metrics = {}
     for c in (-1.0, 1.0):
         writer = ta.SummaryWriter(str(tmp_path / f"c{c}"))
-        metrics[c] = ta.evaluate_reward(BrightnessPlus(c), demos, 1.0, ta.MASKS["Breakout"], "cpu", str(tmp_path),
-                                        writer, ENV, "gt", attention=False)
+        metrics[c] = ta.evaluate_reward(
+            BrightnessPlus(c), demos, 1.0, ta.MASKS["Breakout"], "cpu", str(tmp_path), writer, ENV, "gt", attention=False
+        )
         writer.close()
     assert metrics[-1.0]["spearman_all"] == pytest.approx(-1.0) and metrics[1.0]["spearman_all"] == pytest.approx(1.0)
     for c in (-1.0, 1.0):
@@ -149,10 +199,12 @@ def test_per_state_ranking_is_free_of_the_constant_that_pairs_leave_open(tmp_pat
         assert metrics[c]["spearman_heldout_per_state"] == pytest.approx(1.0)
 
 
-@pytest.mark.skipif(not (os.path.exists(AUTHORS_PARAMS) and os.path.exists(SHIPPED)),
-                    reason="reference reward or shipped Breakout demos absent")
+@pytest.mark.skipif(
+    not (os.path.exists(AUTHORS_PARAMS) and os.path.exists(SHIPPED)),
+    reason="reference reward or shipped Breakout demos absent",
+)
 def test_authors_reward_rises_with_the_score_of_shipped_demos():
-    """SPEC §4: the authors' Breakout reward, on our preprocessing, rises as bricks go and ranks the
+    """The authors' Breakout reward, on our preprocessing, rises as bricks go and ranks the
     shipped games (12 demos + 51 extrapolation games) by score. Measured: Spearman(score, mean r_hat per
     state) 0.83; within each scoring game Spearman(t, r_t) min 0.95, median 0.99. Its summed return
     ranks them backwards (-0.71): r_hat is negative per state (-4.78 .. -0.33), longer games score more, and the
@@ -193,10 +245,15 @@ def test_replay_that_diverges_is_one_clear_error(tiny_atari_demos, tmp_path):
 
 def test_frames_form_loads_like_the_replay(tiny_atari_demos, tmp_path):
     demos = ta.load_demos(str(tiny_atari_demos), ENV)
-    np.savez(tmp_path / "own.npz", frames=np.concatenate([d.frames for d in demos]),
-             episode_ptr=np.cumsum([0] + [len(d.frames) for d in demos]),
-             episode_return=[d.true_return for d in demos], episode_name=[d.name for d in demos],
-             episode_extrapolation=[d.extrapolation for d in demos], meta=json.dumps({"env_id": ENV}))
+    np.savez(
+        tmp_path / "own.npz",
+        frames=np.concatenate([d.frames for d in demos]),
+        episode_ptr=np.cumsum([0] + [len(d.frames) for d in demos]),
+        episode_return=[d.true_return for d in demos],
+        episode_name=[d.name for d in demos],
+        episode_extrapolation=[d.extrapolation for d in demos],
+        meta=json.dumps({"env_id": ENV}),
+    )
     own = ta.load_demos(str(tmp_path / "own.npz"), ENV)
     assert [d.name for d in own] == [d.name for d in demos]
     assert all(np.array_equal(x.frames, y.frames) for x, y in zip(own, demos))
@@ -213,14 +270,47 @@ def test_gen_demos_atari_file_layout(tiny_atari_demos):
 
 
 # ---- the script as a user runs it ----
-@pytest.mark.parametrize("args, expected", [
-    (["--env", "Hopper-v5"], "is not an Atari env"),
-    (["--env", "Pacman3000-v9"], "unknown env"),
-    (["--env", "AsterixNoFrameskip-v4", "--demos", "nope.npz"], "demo file 'nope.npz' not found"),
-])
+def test_env_dependent_defaults_are_filled_before_parsing(capsys, monkeypatch):
+    breakout = ta.parse_args([])
+    assert (breakout.enduro_mode, breakout.num_pairs, breakout.reward_steps) == (False, 6000, 30_000)
+    assert breakout.demos == os.path.join(REPO, "demos", f"{ENV}.npz")
+    enduro = ta.parse_args(["--env", "EnduroNoFrameskip-v4"])
+    assert (enduro.enduro_mode, enduro.num_pairs, enduro.reward_steps) == (True, 2000, 10_000)
+    assert enduro.demos == os.path.join(REPO, "demos", "EnduroNoFrameskip-v4.npz")
+    assert ta.parse_args(["--env-id=EnduroNoFrameskip-v4", "--no-enduro-mode"]).num_pairs == 6000
+    forced = ta.parse_args(["--enduro-mode", "--reward-steps", "7"])
+    assert (forced.enduro_mode, forced.num_pairs, forced.reward_steps) == (True, 2000, 7)
+    monkeypatch.setenv("COLUMNS", "250")  # one line per option
+    with pytest.raises(SystemExit):
+        ta.parse_args(["--env", "EnduroNoFrameskip-v4", "--help"])
+    help_text = capsys.readouterr().out
+    assert re.search(r"--num-pairs INT .*\(default: 2000\)", help_text)
+    assert re.search(r"--reward-steps INT .*\(default: 10000\)", help_text)
+
+
+@pytest.mark.parametrize("content", [None, b"not a torch file"])
+def test_a_reward_model_that_fails_to_load_leaves_no_run_folder(tiny_atari_demos, tmp_path, monkeypatch, content):
+    model = tmp_path / "model.pt"
+    if content is not None:
+        model.write_bytes(content)
+    monkeypatch.chdir(tmp_path)
+    args = ta.Args(demos=str(tiny_atari_demos), reward_model=str(model), reward_only=True, run_name="bad")
+    with pytest.raises(ta.UserError, match="not found" if content is None else "cannot load reward model"):
+        ta.run(args)
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--env", "Hopper-v5"], "is not an Atari env"),
+        (["--env", "Pacman3000-v9"], "unknown env"),
+        (["--env", "AsterixNoFrameskip-v4", "--demos", "nope.npz"], "demo file 'nope.npz' not found"),
+    ],
+)
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
     result = run_script("trex_atari.py", *args, "--run-name", "bad", cwd=tmp_path)
-    assert result.returncode != 0
+    assert result.returncode == 1
     lines = [line for line in result.stderr.splitlines() if line.strip() and not line.startswith(("A.L.E", "[Powered"))]
     assert lines[-1].startswith("error: ") and expected in lines[-1], result.stderr
     if "Asterix" in args[1]:
@@ -229,24 +319,81 @@ def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
 
 
 def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
-    result = run_script("trex_atari.py", "--demos", str(tiny_atari_demos), "--num-pairs", "40", "--num-val-pairs", "20",
-                        "--reward-steps", "40", "--total-timesteps", "256", "--num-envs", "2", "--num-steps", "128",
-                        "--eval-episodes", "1", "--run-name", "tiny", cwd=tmp_path)
+    result = run_script(
+        "trex_atari.py",
+        "--demos",
+        str(tiny_atari_demos),
+        "--num-pairs",
+        "40",
+        "--num-val-pairs",
+        "20",
+        "--reward-steps",
+        "40",
+        "--total-timesteps",
+        "256",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "128",
+        "--eval-episodes",
+        "1",
+        "--run-name",
+        "tiny",
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr
     run_dir = tmp_path / "runs" / "tiny"
     results = json.loads((run_dir / "results.json").read_text())
     assert results["algo"] == "trex" and results["env"] == ENV and results["num_demos"] == 3
-    assert set(results["reward"]) >= {"val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout",
-                                         "spearman_all_per_state", "spearman_heldout_per_state"}
+    assert set(results) >= {"env", "algo", "seed", "policy", "total_timesteps", "wall_time_s", "command", "args"}
+    assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "returns"}
+    assert set(results["reward"]) >= {
+        "val_accuracy",
+        "pearson_all",
+        "spearman_all",
+        "pearson_heldout",
+        "spearman_heldout",
+        "spearman_all_per_state",
+        "spearman_heldout_per_state",
+    }
     assert results["policy"]["episodes"] == 1 and "best_episode" in results["policy"]
     assert results["total_timesteps"] == 256 and results["demos"]["best_return"] == max(
-        t["true_return"] for t in results["reward"]["trajectories"] if t["demo"])
-    for name in ("extrapolation.png", "attention.png", "reward_model.pt", "policy.pt", "ppo_checkpoint.pt"):
+        t["true_return"] for t in results["reward"]["trajectories"] if t["demo"]
+    )
+    for name in ("extrapolation.png", "attention.png", "reward_model.pt", "policy.pt", "checkpoint.pt"):
         assert (run_dir / name).stat().st_size > 0
-    assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
-    reused = run_script("trex_atari.py", "--demos", str(tiny_atari_demos), "--reward-model",
-                        str(run_dir / "reward_model.pt"), "--reward-only", "--num-val-pairs", "20",
-                        "--no-attention-maps", "--run-name", "reuse", cwd=tmp_path)
+    policy = torch.load(run_dir / "policy.pt", map_location="cpu", weights_only=True)
+    assert set(policy) == {"env", "agent", "obs_rms"} and policy["env"] == ENV and policy["obs_rms"] is None
+    ta.AtariAgent(4).load_state_dict(policy["agent"])  # Breakout: 4 actions; strict
+    events = EventAccumulator(str(run_dir))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert tags >= {
+        "charts/learning_rate",
+        "charts/SPS",
+        "losses/value_loss",
+        "losses/policy_loss",
+        "losses/entropy",
+        "losses/old_approx_kl",
+        "losses/approx_kl",
+        "losses/clipfrac",
+        "losses/explained_variance",
+    }
+    assert [e.step for e in events.Scalars("losses/clipfrac")] == [256]  # one PPO update of 2 envs x 128 steps
+    reused = run_script(
+        "trex_atari.py",
+        "--demos",
+        str(tiny_atari_demos),
+        "--reward-model",
+        str(run_dir / "reward_model.pt"),
+        "--reward-only",
+        "--num-val-pairs",
+        "20",
+        "--no-attention-maps",
+        "--run-name",
+        "reuse",
+        cwd=tmp_path,
+    )
     assert reused.returncode == 0, reused.stderr
     again = json.loads((tmp_path / "runs" / "reuse" / "results.json").read_text())
     assert again["policy"] is None
@@ -254,9 +401,27 @@ def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
 
 
 def test_resume_continues_ppo_from_its_checkpoint(tiny_atari_demos, tmp_path):
-    common = ["--demos", str(tiny_atari_demos), "--num-pairs", "20", "--num-val-pairs", "10", "--reward-steps", "10",
-              "--num-envs", "2", "--num-steps", "64", "--eval-episodes", "1", "--save-every", "1",
-              "--no-attention-maps", "--run-name", "r"]
+    common = [
+        "--demos",
+        str(tiny_atari_demos),
+        "--num-pairs",
+        "20",
+        "--num-val-pairs",
+        "10",
+        "--reward-steps",
+        "10",
+        "--num-envs",
+        "2",
+        "--num-steps",
+        "64",
+        "--eval-episodes",
+        "1",
+        "--save-every",
+        "1",
+        "--no-attention-maps",
+        "--run-name",
+        "r",
+    ]
     first = run_script("trex_atari.py", *common, "--total-timesteps", "256", cwd=tmp_path)
     assert first.returncode == 0, first.stderr
     model = (tmp_path / "runs" / "r" / "reward_model.pt").read_bytes()
