@@ -7,7 +7,8 @@
 For each run: results.json and extrapolation.png (Atari: also attention.png) are copied, and
 learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
 full-game score; beside it the learned return of the training episodes and, with --true-reward-run,
-the demonstrator's PPO on the true reward). An Atari run whose PPO is still going gets its curve so far
+the demonstrator's PPO on the true reward); MuJoCo also return_curve.png, the true return beside the learned
+return. An Atari run whose PPO is still going gets its curve so far
 and a row marked "in progress".
 """
 
@@ -161,14 +162,13 @@ def main(argv):
         for f in ("results.json", "extrapolation.png"):
             shutil.copy(os.path.join(run_dir, f), out)
         r = json.load(open(os.path.join(run_dir, "results.json")))
-        plot_learning_curve(
-            EventAccumulator(run_dir).Reload(),
-            "charts/episodic_distance",
-            "forward distance",
-            r["demos"]["best_distance"],
-            f"{r['env']} stage {r['stage']}, seed {r['seed']}",
-            os.path.join(out, "learning_curve.png"),
-        )
+        events = EventAccumulator(run_dir).Reload()
+        title = f"{r['env']} stage {r['stage']}, seed {r['seed']}"
+        for tag, label, best, png in (
+            ("charts/episodic_distance", "forward distance", r["demos"]["best_distance"], "learning_curve.png"),
+            ("charts/episodic_return", "true return", r["demos"]["best_return"], "return_curve.png"),
+        ):
+            plot_learning_curve(events, tag, label, best, title, os.path.join(out, png))
         paper_demo, paper_trex = PAPER.get((r["env"], r["stage"]), (float("nan"), float("nan")))
         p, d = r["policy"], r["demos"]
         print(
