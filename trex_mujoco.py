@@ -336,14 +336,13 @@ class RewardEnsemble(nn.Module):
         self.register_buffer("member_std", torch.ones(num_members))  # std_k over the demo states, set after training
 
     def forward(self, obs):
-        """obs (N, obs_dim), the same states for every member, or (K, N, obs_dim), one batch per member -> (K, N)."""
-        batch_shape = obs.shape[:-1]
-        x = obs.reshape(-1, obs.shape[-1]) if obs.dim() == 2 else obs.reshape(len(self.member_std), -1, obs.shape[-1])
+        """obs (N, obs_dim): the same states for every member, or (K, N, obs_dim): one batch per member -> (K, N)."""
+        x = obs.expand(len(self.member_std), *obs.shape) if obs.dim() == 2 else obs
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b, x.expand(len(w), *x.shape[-2:]) if x.dim() == 2 else x, w)
+            x = torch.baddbmm(b, x, w)
             if i < len(self.weights) - 1:
                 x = F.relu(x)
-        return x.reshape(len(self.member_std), *batch_shape[-1 if obs.dim() == 2 else 1 :])
+        return x.squeeze(-1)
 
     def l2(self):
         """sum ||W||^2 over the weight matrices, per member (K,) (the authors' code)"""
@@ -373,8 +372,8 @@ def pair_accuracy(ensemble, obs_flat, pairs, snippet_len):
     """Fraction of pairs each member orders like the ranking, (K,); pairs as sample_pairs returns, stacked per member."""
     start_a, len_a, start_b, len_b, label = pairs
     with torch.inference_mode():
-        ret_a = snippet_returns(ensemble, obs_flat, start_a, len_a, snippet_len)
-        ret_b = snippet_returns(ensemble, obs_flat, start_b, len_b, snippet_len)
+        starts, lengths = np.concatenate([start_a, start_b], 1), np.concatenate([len_a, len_b], 1)
+        ret_a, ret_b = snippet_returns(ensemble, obs_flat, starts, lengths, snippet_len).chunk(2, 1)
     return ((ret_b > ret_a).long() == torch.as_tensor(label)).float().mean(-1).numpy()
 
 

@@ -36,7 +36,8 @@ class Args:
 
 def learned_reward_sps(args):
     """trex_mujoco.train_ppo on a 5-net ensemble (its weights do not change the cost)."""
-    obs_dim, act_dim = (tm.make_env(args.env)().observation_space.shape[0], tm.make_env(args.env)().action_space.shape[0])
+    with tm.make_env(args.env)() as env:
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     ensemble = tm.RewardEnsemble(obs_dim, 5, seed=1)
     run_args = tm.Args(env=args.env, total_timesteps=args.iterations * 2048, save_every=10**9)
     with tempfile.TemporaryDirectory() as run_dir:
