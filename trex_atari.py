@@ -41,6 +41,7 @@ from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 gym.register_envs(ale_py)
 
 EVAL_SEED_OFFSET = 17  # evaluation env seeds: seed * 1000 + EVAL_SEED_OFFSET + episode, apart from training seeds
+REWARD_PASS_BATCH = 256  # frame stacks per reward-net pass over a PPO rollout (a 29 MB float32 copy at a time)
 # (top, bottom) rows zeroed in all 4 frames (after /255), the authors' per-game masks: paper App. D masks the score
 # and the lives left in every game, and also Beam Rider's sector and enemies left, the bottom of Enduro's dashboard
 # (the car's position in the race), Seaquest's divers and oxygen, Hero's power and inventory
@@ -782,6 +783,15 @@ class AtariAgent(nn.Module):
         return action, probs.log_prob(action), probs.entropy(), self.critic(hidden)
 
 
+def rollout_rewards(reward_net, next_frames, mask, device):
+    """r_t = sigmoid(r_hat(masked s_{t+1})) (paper §5.2) for a whole rollout of uint8 stacks (T, N, 4, 84, 84) -> (T, N),
+    REWARD_PASS_BATCH stacks per forward pass instead of one small pass per env step."""
+    with torch.no_grad():
+        flat_frames = next_frames.reshape((-1,) + next_frames.shape[2:])
+        r_hat = torch.cat([reward_net(preprocess(chunk, mask, device)) for chunk in flat_frames.split(REWARD_PASS_BATCH)])
+    return torch.sigmoid(r_hat).view(next_frames.shape[:2])
+
+
 def train_ppo(reward_net, mask, args, device, run_dir, writer):
     """CleanRL's ppo_atari loop, with the env reward replaced by r_t = sigmoid(r_hat(masked s_{t+1})) (paper §5.2).
     Lines that T-REX changes say "T-REX:"; resume lines say "resume:"."""
@@ -822,6 +832,8 @@ def train_ppo(reward_net, mask, args, device, run_dir, writer):
     rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)
     dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
     values = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    # T-REX: s_{t+1} of every step, scored by the reward net in one pass after the rollout
+    next_frames = torch.zeros_like(obs)
     # T-REX: each game's return under the learned reward, logged beside its true score
     learned_game_return, game_length = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64)
     recent_true, recent_learned = [], []
@@ -841,6 +853,7 @@ def train_ppo(reward_net, mask, args, device, run_dir, writer):
         optimizer.param_groups[0]["lr"] = lrnow
         clip_coef = frac * args.clip_coef  # T-REX: the authors' Baselines PPO anneals the clip range too (CleanRL: fixed)
 
+        game_ends = []  # T-REX: (step, env, true score, global_step) of each game that ended in this rollout
         for step in range(0, args.num_steps):
             global_step += args.num_envs
             obs[step] = next_obs
@@ -856,26 +869,30 @@ def train_ppo(reward_net, mask, args, device, run_dir, writer):
             # TRY NOT TO MODIFY: execute the game and log data.
             next_obs, _, terminations, truncations, infos = envs.step(action.cpu().numpy())  # T-REX: env reward unused
             next_done = np.logical_or(terminations, truncations)
-            # T-REX: r_t = sigmoid(r_hat(masked s_{t+1})); s_{t+1} of an episode that ended is its final observation
-            post_step = next_obs
+            # T-REX: the reward sees s_{t+1}; for an episode that ended that is its final observation, not the reset one
+            next_frames[step] = torch.as_tensor(next_obs).to(device)
             if next_done.any():
-                post_step = next_obs.copy()
-                post_step[next_done] = np.stack(infos["final_obs"][next_done])
-            with torch.no_grad():
-                reward = torch.sigmoid(reward_net(preprocess(post_step, mask, device))).cpu().numpy()
-            rewards[step] = torch.tensor(reward).to(device).view(-1)
+                final_frames = np.stack(infos["final_obs"][next_done])
+                next_frames[step, torch.as_tensor(next_done)] = torch.as_tensor(final_frames).to(device)
             next_obs, next_done = torch.as_tensor(next_obs).to(device), torch.Tensor(next_done).to(device)  # uint8 obs
 
             # EpisodicLife ends an episode at each lost life: a game's true score comes as final_info["game_return"]
             # when the game really ends (gymnasium 1.x final_info: a dict of arrays, "_<key>" marks the envs)
-            learned_game_return += reward  # T-REX
-            game_length += 1
             final_info = infos.get("final_info", {})
             for i in np.flatnonzero(final_info.get("_game_return", [])):
-                writer.add_scalar("charts/episodic_return", final_info["game_return"][i], global_step)
-                writer.add_scalar("charts/learned_episodic_return", learned_game_return[i], global_step)  # T-REX
-                writer.add_scalar("charts/episodic_length", game_length[i], global_step)
-                recent_true.append(final_info["game_return"][i])
+                game_ends.append((step, i, final_info["game_return"][i], global_step))  # T-REX: logged below
+
+        rewards[:] = rollout_rewards(reward_net, next_frames, mask, device)  # T-REX: the learned reward, in one pass
+        # T-REX: each game's learned return, step by step, logged when the game ended
+        for step, step_rewards in enumerate(rewards.cpu().numpy()):
+            learned_game_return += step_rewards
+            game_length += 1
+            while game_ends and game_ends[0][0] == step:
+                _, i, true_return, end_step = game_ends.pop(0)
+                writer.add_scalar("charts/episodic_return", true_return, end_step)
+                writer.add_scalar("charts/learned_episodic_return", learned_game_return[i], end_step)
+                writer.add_scalar("charts/episodic_length", game_length[i], end_step)
+                recent_true.append(true_return)
                 recent_learned.append(learned_game_return[i])
                 learned_game_return[i], game_length[i] = 0.0, 0
 

@@ -3,6 +3,7 @@
     python docs/collect_results.py runs/HalfCheetah-v5__trex__s1__gt__1 runs/Hopper-v5__trex__s1__gt__1
     python docs/collect_results.py runs/BreakoutNoFrameskip-v4__trex__gt__1 \
         --true-reward-run runs/gen_demos__BreakoutNoFrameskip-v4__1
+    python docs/collect_results.py --table5 runs docs/results   # paper Table 5 from every run folder in them
 
 For each run: results.json and extrapolation.png (Atari: also attention.png) are copied, and
 learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
@@ -130,7 +131,64 @@ def collect_atari(run_dir, out, true_reward_run):
     )
 
 
+# results.json args that may differ between the runs of one Table 5 cell
+PER_RUN_ARGS = {"seed", "run_name", "reward_model", "resume", "ranking", "reward_only", "capture_video"}
+
+
+def table5(folders):
+    """Paper Table 5 from results.json files alone: per cell, the mean (std) forward distance over every evaluation
+    rollout of every run (paper: 5 PPO runs x 5 rollouts), with the number of trials, beside the paper's numbers."""
+    trials = {}  # (method, env, stage) -> distances
+    best_demo, configs = {}, {}
+    for folder in folders:
+        for name in sorted(os.listdir(folder)):
+            path = os.path.join(folder, name, "results.json")
+            if not os.path.exists(path):
+                continue
+            r = json.load(open(path))
+            if r.get("policy") is None or r.get("stage") is None or "NoFrameskip" in r["env"]:
+                continue  # reward-only runs, --num-demos runs, Atari
+            method = {"bco": "BCO", "gail": "GAIL"}.get(
+                r["algo"], {"gt": "T-REX", "time": "T-REX (time-ordered)"}.get(r.get("ranking"))
+            )
+            if method is None:
+                continue  # noisy rankings belong to the noise study
+            trials.setdefault((method, r["env"], r["stage"]), []).extend(r["policy"]["distances"])
+            best_demo[(r["env"], r["stage"])] = r["demos"]["best_distance"]
+            if r["algo"] == "trex":  # one T-REX configuration per cell: only the per-run options may differ
+                config = {k: v for k, v in r["args"].items() if k not in PER_RUN_ARGS}
+                first = configs.setdefault((r["env"], r["stage"]), (name, config))
+                differ = sorted(k for k in config.keys() | first[1].keys() if config.get(k) != first[1].get(k))
+                if differ:
+                    sys.exit(
+                        f"error: {name} and {first[0]} (T-REX, {r['env']} stage {r['stage']}) differ in "
+                        f"{', '.join('--' + k.replace('_', '-') for k in differ)}: pass folders of one configuration"
+                    )
+    cells = sorted(best_demo, key=lambda cell: (list(PAPER).index(cell) if cell in PAPER else len(PAPER), cell))
+    print("| method | " + " | ".join(f"{env} stage {stage}" for env, stage in cells) + " |")
+    print("|---" * (len(cells) + 1) + "|")
+    print(
+        "| best demo (ours / paper) | "
+        + " | ".join(f"{best_demo[c]:.2f} / {PAPER.get(c, (float('nan'),))[0]:.2f}" for c in cells)
+        + " |"
+    )
+    for method in ("T-REX", "T-REX (time-ordered)", "BCO", "GAIL"):
+        row = []
+        for cell in cells:
+            d = trials.get((method, *cell))
+            row.append(
+                "—" if d is None else f"{np.mean(d):.2f} ({np.std(d):.2f}), n={len(d)}, {np.mean(d) / best_demo[cell]:.1f}×"
+            )
+        print(f"| {method} | " + " | ".join(row) + " |")
+    print("| T-REX, paper | " + " | ".join(f"{PAPER[c][1]:.2f}" if c in PAPER else "—" for c in cells) + " |")
+    beats = [c for c in cells if ("T-REX", *c) in trials and np.mean(trials[("T-REX", *c)]) > best_demo[c]]
+    print(f"\nT-REX beats the best demo in {len(beats)} of {len(cells)} cells (paper: 6 of 8)")
+
+
 def main(argv):
+    if argv[:1] == ["--table5"]:
+        table5(argv[1:] or ["runs"])
+        return
     true_reward_run = None
     if "--true-reward-run" in argv:  # Atari: draw PPO on the true reward (gen_demos_ppo.py's run) beside T-REX
         i = argv.index("--true-reward-run")

@@ -318,6 +318,37 @@ def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
     assert not (tmp_path / "runs").exists()
 
 
+# ---- PPO on the learned reward (paper §5.2) ----
+def test_rollout_rewards_equal_the_per_step_sigmoid_of_r_hat():
+    torch.manual_seed(0)
+    net, mask = ta.RewardNet().eval(), ta.MASKS["Breakout"]
+    frames = torch.randint(0, 256, (3, 100, 4, 84, 84), dtype=torch.uint8)  # 300 stacks: two passes of 256 and 44
+    batched = ta.rollout_rewards(net, frames, mask, torch.device("cpu"))
+    with torch.no_grad():
+        per_step = torch.stack([torch.sigmoid(net(ta.preprocess(frames[t], mask, torch.device("cpu")))) for t in range(3)])
+    assert batched.shape == (3, 100)
+    torch.testing.assert_close(batched, per_step, rtol=0, atol=1e-6)
+
+
+class ConstantReward(torch.nn.Module):
+    def forward(self, x):
+        return torch.zeros(len(x))
+
+
+def test_each_game_is_logged_with_its_own_learned_return(tmp_path):
+    """r_hat = 0 gives sigmoid(0) = 1/2 a step, so every logged game's learned return is half its length."""
+    args = ta.Args(env=ENV, total_timesteps=1024, num_envs=2, num_steps=128, save_every=10**9)
+    writer = ta.SummaryWriter(str(tmp_path))
+    ta.train_ppo(ConstantReward(), ta.MASKS["Breakout"], args, torch.device("cpu"), str(tmp_path), writer)
+    writer.close()
+    events = EventAccumulator(str(tmp_path)).Reload()
+    learned = events.Scalars("charts/learned_episodic_return")
+    lengths = events.Scalars("charts/episodic_length")
+    assert len(learned) == len(lengths) == len(events.Scalars("charts/episodic_return")) >= 2
+    assert [e.step for e in learned] == [e.step for e in lengths]
+    assert [e.value for e in learned] == [0.5 * e.value for e in lengths]
+
+
 def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
     result = run_script(
         "trex_atari.py",

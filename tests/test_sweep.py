@@ -1,0 +1,171 @@
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from conftest import REPO, run_script
+
+spec = importlib.util.spec_from_file_location("sweep", os.path.join(REPO, "benchmarks", "sweep.py"))
+sweep = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(sweep)
+
+
+def _arg(run, flag):
+    return run.argv[run.argv.index(flag) + 1] if flag in run.argv else None
+
+
+# ---- grid expansion ----
+def test_table5_grid_has_every_cell_and_ppo_seeds_reuse_a_reward_of_the_same_cell():
+    runs = sweep.expand(sweep.Args())
+    names = [run.name for run in runs]
+    assert len(names) == len(set(names))
+    cells = {(_arg(r, "--env"), int(_arg(r, "--stage"))) for r in runs}
+    assert cells == {(env, stage) for env, stages in sweep.STAGES.items() for stage in stages}  # 8 cells, no Ant stage 3
+    by_name = {run.name: run for run in runs}
+    for i, run in enumerate(runs):
+        if run.needs is None:
+            continue
+        reward = by_name[run.needs]
+        assert runs.index(reward) < i and "--reward-only" in reward.argv
+        assert _arg(run, "--reward-model") == os.path.join("runs", reward.name, "reward_model.pt")
+        for flag in ("--env", "--stage", "--ranking"):
+            assert _arg(run, flag) == _arg(reward, flag)
+    ppo = [r for r in runs if r.needs]
+    # stage 1: 2 reward seeds x 5 PPO seeds (true ranking) + 1 x 1 (time-ordered); other stages 1 x 5
+    for env, stages in sweep.STAGES.items():
+        for stage in stages:
+            cell = [r for r in ppo if _arg(r, "--env") == env and _arg(r, "--stage") == str(stage)]
+            assert len(cell) == (11 if stage == 1 else 5)
+            assert {_arg(r, "--ranking") for r in cell} == ({"gt", "time"} if stage == 1 else {"gt"})
+    baselines = [r for r in runs if r.argv[0] in ("bco.py", "gail.py")]
+    assert len(baselines) == 2 * 8 and all(r.needs is None for r in baselines)
+
+
+def test_noise_grid_levels_and_extra_args():
+    runs = sweep.expand(sweep.Args(grid="noise", reward_seeds=[1, 2, 3], extra_args="--total-timesteps 1000"))
+    assert len(runs) == 6 * 3 and all(r.needs is None and _arg(r, "--env") == "Hopper-v5" for r in runs)
+    level0 = [r for r in runs if "noisy0" in r.name]
+    assert all(_arg(r, "--ranking") == "gt" and "--noise-swaps" not in r.argv for r in level0)
+    swaps = sorted({int(_arg(r, "--noise-swaps")) for r in runs if _arg(r, "--ranking") == "noisy"})
+    assert swaps == [2, 4, 8, 15, 30]
+    assert all(r.argv[-2:] == ["--total-timesteps", "1000"] for r in runs)
+
+
+# ---- skip and resume ----
+def test_finished_runs_are_skipped_and_killed_ones_resume(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    trex, bco = sweep.Run("a", ["trex_mujoco.py"]), sweep.Run("b", ["bco.py"])
+    assert sweep.status(trex) == sweep.status(bco) == "new"
+    os.makedirs("runs/a")
+    open("runs/a/reward_model.pt", "w").close()  # killed after reward learning, before PPO's first checkpoint
+    assert sweep.status(trex) == "resume" and sweep.command(trex)[-1] == "--resume"
+    os.makedirs("runs/b")
+    open("runs/b/checkpoint.pt", "w").close()
+    assert sweep.status(bco) == "new" and "--resume" not in sweep.command(bco)  # bco.py has no --resume
+    open("runs/a/results.json", "w").close()
+    assert sweep.status(trex) == "done"
+
+
+FAKE_RUN = """
+import json, os, sys
+name = sys.argv[sys.argv.index("--run-name") + 1]
+with open(os.path.join("runs", "order.txt"), "a") as f:
+    f.write(name + "\\n")
+if name.startswith("bad"):
+    sys.exit(1)
+os.makedirs(os.path.join("runs", name), exist_ok=True)
+json.dump({"argv": sys.argv[1:]}, open(os.path.join("runs", name, "results.json"), "w"))
+"""
+
+
+def test_local_runner_orders_waves_skips_done_and_the_dependents_of_a_failed_reward(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    fake = tmp_path / "fake.py"
+    fake.write_text(FAKE_RUN)
+    monkeypatch.setattr(sweep, "command", lambda run: [sys.executable, str(fake), *run.argv[1:]])
+    runs = [
+        sweep.Run("r1", ["trex_mujoco.py", "--run-name", "r1"]),
+        sweep.Run("bad", ["trex_mujoco.py", "--run-name", "bad"]),
+        sweep.Run("r1__ppo1", ["trex_mujoco.py", "--run-name", "r1__ppo1"], needs="r1"),
+        sweep.Run("bad__ppo1", ["trex_mujoco.py", "--run-name", "bad__ppo1"], needs="bad"),
+    ]
+    assert sweep.run_local(runs, workers=2) == {"bad", "bad__ppo1"}
+    order = (tmp_path / "runs" / "order.txt").read_text().split()
+    assert sorted(order) == ["bad", "r1", "r1__ppo1"] and order.index("r1__ppo1") > order.index("r1")
+    assert sweep.run_local(runs, workers=2) == {"bad", "bad__ppo1"}  # again: only the failed reward reruns
+    assert (tmp_path / "runs" / "order.txt").read_text().split() == order + ["bad"]
+
+
+# ---- SLURM ----
+@pytest.mark.parametrize("left", ["nothing", "checkpoint", "results"])
+def test_sbatch_task_runs_resumes_or_skips_its_command(tmp_path, monkeypatch, left):
+    monkeypatch.chdir(tmp_path)
+    runs = [r for r in sweep.expand(sweep.Args(envs=["Hopper-v5"], stages=[2], ppo_seeds=[1])) if r.needs is None]
+    script = sweep.sbatch_script(runs, "trex_table5_1", sweep.Args(), python="fakepython")
+    assert "#SBATCH --array=0-2" in script and "#SBATCH --job-name=trex_table5_1" in script
+    (tmp_path / "fakepython").write_text('#!/bin/bash\necho "ran: $*" > "$PWD/ran.txt"\n')
+    os.chmod(tmp_path / "fakepython", 0o755)
+    run = runs[0]  # trex_mujoco.py --reward-only
+    os.makedirs(f"runs/{run.name}")
+    if left != "nothing":
+        open(f"runs/{run.name}/{'checkpoint.pt' if left == 'checkpoint' else 'results.json'}", "w").close()
+    env = dict(os.environ, SLURM_ARRAY_TASK_ID="0", PATH=f"{tmp_path}:{os.environ['PATH']}")
+    result = subprocess.run(["bash", "-c", script], env=env, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    if left == "results":
+        assert "done, skipped" in result.stdout and not (tmp_path / "ran.txt").exists()
+    else:
+        ran = (tmp_path / "ran.txt").read_text().split()
+        assert ran[1] == os.path.join(REPO, "trex_mujoco.py")
+        assert ran[2:] == run.argv[1:] + (["--resume"] if left == "checkpoint" else [])
+
+
+def test_slurm_writes_two_waves_and_says_how_to_submit_without_sbatch(tmp_path):
+    env = dict(os.environ, PATH=os.path.dirname(sys.executable))  # no sbatch on PATH
+    result = subprocess.run(
+        [sys.executable, os.path.join(REPO, "benchmarks", "sweep.py"), "table5", "--envs", "Ant-v5", "--slurm"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 0, result.stderr
+    first, second = (tmp_path / "runs" / f"sweep_table5_{w}.sbatch" for w in (1, 2))
+    assert "#SBATCH --array=0-7" in first.read_text()  # Ant: 3 + 1 rewards (stage 1: 2 + time-ordered), 4 baselines
+    assert "#SBATCH --array=0-15" in second.read_text()  # 5 + 5 + 1 PPO runs at stage 1, 5 at stage 2
+    assert "sbatch --dependency=afterany:$jid" in result.stdout
+
+
+def test_unknown_env_is_one_clear_error(tmp_path):
+    result = run_script("benchmarks/sweep.py", "table5", "--envs", "Walker2d-v5", cwd=tmp_path)
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines() == [
+        "error: unknown env Walker2d-v5 (Table 5 has HalfCheetah-v5, Hopper-v5, Ant-v5)"
+    ]
+    assert not (tmp_path / "runs").exists()
+
+
+# ---- the table (docs/collect_results.py --table5) ----
+def _results(folder, name, **fields):
+    os.makedirs(folder / name)
+    base = {"env": "Hopper-v5", "stage": 1, "algo": "trex", "ranking": "gt", "demos": {"best_distance": 2.0}}
+    base["args"] = {"seed": 1, "run_name": name, "ctrl_cost": 0.1}
+    (folder / name / "results.json").write_text(json.dumps({**base, **fields}))
+
+
+def test_table5_pools_every_rollout_of_a_cell_and_refuses_mixed_configurations(tmp_path):
+    _results(tmp_path, "reward", policy=None)  # a --reward-only run: no trials
+    _results(tmp_path, "a", policy={"distances": [1.0, 3.0]})
+    _results(tmp_path, "b", policy={"distances": [5.0, 7.0]}, args={"seed": 2, "run_name": "b", "ctrl_cost": 0.1})
+    _results(tmp_path, "bco", algo="bco", policy={"distances": [1.0]}, args={})
+    result = run_script("docs/collect_results.py", "--table5", str(tmp_path), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    rows = {line.split(" | ")[0].strip("| "): line for line in result.stdout.splitlines()}
+    assert "4.00 (2.24), n=4, 2.0×" in rows["T-REX"] and "1.00 (0.00), n=1, 0.5×" in rows["BCO"]
+    assert "T-REX beats the best demo in 1 of 1 cells" in result.stdout
+    _results(tmp_path, "c", policy={"distances": [1.0]}, args={"seed": 3, "run_name": "c", "ctrl_cost": 0.5})
+    result = run_script("docs/collect_results.py", "--table5", str(tmp_path), cwd=tmp_path)
+    assert result.returncode == 1 and "differ in --ctrl-cost" in result.stderr
