@@ -93,9 +93,9 @@ class Args:
     num_checkpoints: int = 50
     """MuJoCo: number of checkpoints, training stops at the last (default: 50 HalfCheetah-v5, 40 Hopper-v5,
     48 Ant-v5, 40 other envs)"""
-    checkpoint_update_1: bool = False
+    checkpoint_update_1: bool = True
     """MuJoCo: also checkpoint the policy after update 1, a near-random demonstrator (Baselines' ppo2 saves one at
-    update 1, so the authors' worst MuJoCo demos came from it)"""
+    update 1, so the authors' worst MuJoCo demos came from it; its short episodes pin the constant in r_hat)"""
     min_demo_steps: int = 1000
     """MuJoCo: each checkpoint is rolled out for full episodes until at least this many steps"""
     demo_updates: list[int] = field(default_factory=lambda: atari_schedule("BreakoutNoFrameskip-v4")[0])
@@ -111,8 +111,12 @@ class Args:
     update_XXXXX.pt) into a demo file, e.g. GAIL's demos (paper §5.2: 10 games of the best demo's checkpoint)"""
     rollout_episodes: int = 10
     """games for --rollout-from"""
+    agc_dir: Optional[str] = None
+    """Atari: no training; turn the Atari Grand Challenge dataset in this folder (trajectories/ and screens/) into a
+    frames-form file of the 12 human demos the paper selected for --env (App. F; games: see AGC_GAMES)"""
     out: Optional[str] = None
-    """demo file to write; None: demos/<env>.npz (with --rollout-from: demos/<env>_gail.npz)"""
+    """demo file to write; None: demos/<env>.npz (with --rollout-from: demos/<env>_gail.npz, with --agc-dir:
+    demos/<env>_agc.npz)"""
     run_name: Optional[str] = None
     """TensorBoard and checkpoint folder under runs/; None: gen_demos__<env>__<seed>"""
     resume: bool = False
@@ -481,6 +485,10 @@ def rollout_atari_episode(agent, env_id, seed, device):
 
 
 # ---- Files ----
+class UserError(Exception):
+    """Bad input: reported as one line, exit status 1."""
+
+
 def save_atomic(path, save_fn):
     """Write through a temp name so that a killed run never leaves a half-written file."""
     tmp = path + ".tmp"
@@ -925,6 +933,116 @@ def rollout_saved_checkpoint(args):
     )
 
 
+# ---- Human demos from the Atari Grand Challenge dataset (paper App. F; Kurin et al. 2017) ----
+# dataset game name -> (env id, the authors' spacing: every k-th trajectory of those with distinct final scores)
+AGC_GAMES = {
+    "spaceinvaders": ("SpaceInvadersNoFrameskip-v4", 4),
+    "qbert": ("QbertNoFrameskip-v4", 3),
+    "mspacman": ("MsPacmanNoFrameskip-v4", 3),
+    "pinball": ("VideoPinballNoFrameskip-v4", 1),
+    "revenge": ("MontezumaRevengeNoFrameskip-v4", 1),
+}
+AGC_DEMOS = 12  # App. F: "selected 12 of these demonstrations"
+
+
+def read_agc_trajectory(path):
+    """(final score, ends in a game over, number of emulator frames) of trajectories/<game>/<id>.txt: a metadata
+    line, the header frame,reward,score,terminal,action, then one row per frame."""
+    with open(path) as f:
+        lines = [line.strip() for line in f if line.strip()]
+    if len(lines) < 3 or not lines[1].replace(" ", "").startswith("frame,reward,score,terminal"):
+        raise UserError(
+            f"'{path}' is not an Atari Grand Challenge trajectory (a metadata line, the header "
+            "frame,reward,score,terminal,action, then a row per frame)"
+        )
+    last = lines[-1].split(",")
+    try:
+        return float(last[2]), last[3].strip().lower() in ("true", "1"), len(lines) - 2
+    except (IndexError, ValueError):
+        raise UserError(f"'{path}': cannot read the score and terminal flag of its last row '{lines[-1]}'") from None
+
+
+def agc_frames(screens_dir, num_frames):
+    """One 84x84 frame per agent step, as MaxAndSkip(4) and WarpFrame make them from the emulator: the pixel max of
+    frames 4k+2 and 4k+3 (<frame>.png, RGB 210x160), gray, area-resized (the authors' agc_demos.py does the same)."""
+    from PIL import Image  # Pillow, installed with matplotlib
+
+    class Screens(gym.Env):  # only lends WarpFrame the screen's shape
+        observation_space = gym.spaces.Box(0, 255, (210, 160, 3), np.uint8)
+
+    warp, frames = WarpFrame(Screens()), []
+    for k in range(num_frames // 4):
+        paths = [os.path.join(screens_dir, f"{4 * k + i}.png") for i in (2, 3)]
+        if not all(os.path.exists(p) for p in paths):
+            raise UserError(f"'{screens_dir}' lacks {paths[0]} or {paths[1]}: the screens of this game are incomplete")
+        pair = [np.asarray(Image.open(p).convert("RGB")) for p in paths]
+        frames.append(warp.observation(np.maximum(*pair)))
+    if not frames:
+        raise UserError(f"'{screens_dir}': a trajectory of {num_frames} frames, fewer than one agent step of 4")
+    return np.stack(frames)
+
+
+def convert_agc(args):
+    """The paper's selection (App. F, as the authors' agc_demos.py): trajectories that end in a game over (all of
+    them for Montezuma's Revenge, where few do), sorted by final score, one per distinct score, then every k-th
+    from the lowest, 12 in all; written in the frames form that trex_atari.py reads."""
+    game = next((name for name, (env_id, _) in AGC_GAMES.items() if env_id == args.env), None)
+    if game is None:
+        games = ", ".join(env_id for env_id, _ in AGC_GAMES.values())
+        raise UserError(f"the Atari Grand Challenge has no {args.env}; its games: {games}")
+    trajectories, screens = (os.path.join(args.agc_dir, sub, game) for sub in ("trajectories", "screens"))
+    if not (os.path.isdir(trajectories) and os.path.isdir(screens)):
+        raise UserError(
+            f"'{args.agc_dir}' has no trajectories/{game}/ and screens/{game}/; pass the folder of the Atari Grand "
+            "Challenge dataset (atarigrandchallenge.com) that holds trajectories/ and screens/"
+        )
+    ids = sorted((f[: -len(".txt")] for f in os.listdir(trajectories) if f.endswith(".txt")), key=lambda i: (len(i), i))
+    candidates = []
+    for traj_id in ids:
+        score, terminal, num_frames = read_agc_trajectory(os.path.join(trajectories, f"{traj_id}.txt"))
+        if terminal or game == "revenge":
+            candidates.append((score, traj_id, num_frames))
+    distinct, seen = [], set()
+    for candidate in sorted(candidates, key=lambda c: c[0]):  # a repeated score keeps its first trajectory
+        if candidate[0] not in seen:
+            seen.add(candidate[0])
+            distinct.append(candidate)
+    step = AGC_GAMES[game][1]
+    chosen = distinct[: AGC_DEMOS * step : step]
+    if len(chosen) < AGC_DEMOS:
+        raise UserError(
+            f"'{trajectories}': {len(distinct)} usable trajectories with distinct scores, the paper's selection needs "
+            f"{(AGC_DEMOS - 1) * step + 1} (12, every {step})"
+        )
+    episodes = []
+    for score, traj_id, num_frames in chosen:
+        if not os.path.isdir(os.path.join(screens, traj_id)):
+            raise UserError(f"'{screens}' has no folder {traj_id}/ for trajectory {traj_id}: the dataset is incomplete")
+        episodes.append((traj_id, score, agc_frames(os.path.join(screens, traj_id), num_frames)))
+        print(f"human demo {traj_id}: score {score:g}, {len(episodes[-1][2])} agent steps", flush=True)
+    frames = np.concatenate([e[2] for e in episodes])
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "form": "frames",
+        "env_id": args.env,
+        "source": f"Atari Grand Challenge, {game}: game-over trajectories, distinct scores, every {step}",
+        "command": "python " + " ".join(sys.argv),
+        "versions": versions(ale_py),
+    }
+    out_path = args.out or os.path.join("demos", f"{args.env}_agc.npz")
+    save_npz(
+        out_path,
+        {
+            "frames": frames,
+            "episode_ptr": np.concatenate([[0], np.cumsum([len(e[2]) for e in episodes])]).astype(np.int64),
+            "episode_return": np.array([e[1] for e in episodes]),
+            "episode_name": np.array([e[0] for e in episodes]),
+            "meta": np.asarray(json.dumps(meta)),
+        },
+    )
+    print(f"wrote {out_path}: {len(episodes)} human demos, scores {chosen[0][0]:g} .. {chosen[-1][0]:g}")
+
+
 def main():
     env = env_from_argv(sys.argv[1:], Args.env)
     args = tyro.cli(Args, default=Args(env=env, **env_defaults(env)))
@@ -936,6 +1054,11 @@ def main():
         )
     if args.rollout_from:
         return rollout_saved_checkpoint(args)
+    if args.agc_dir:
+        try:
+            return convert_agc(args)
+        except UserError as e:
+            sys.exit(f"error: {e}")
     atari = is_atari(args.env)
     if atari and (not args.demo_updates or min(args.demo_updates + args.extrapolation_updates) < 1):
         sys.exit("error: --demo-updates needs one or more PPO updates; updates count from 1")

@@ -75,15 +75,15 @@ class Args:
     # reward learning (paper §5.1)
     ensemble_size: int = 5
     """reward nets, each trained on its own random pairs"""
-    num_pairs: int = 5000
-    """training snippet pairs per ensemble member"""
-    num_val_pairs: int = 1000
+    num_pairs: int = 8000
+    """training snippet pairs per ensemble member (the authors' code: 10,000 split 80/20; paper §5.1: 5,000)"""
+    num_val_pairs: int = 2000
     """held-out validation pairs per ensemble member"""
-    snippet_mode: Literal["window", "episode"] = "window"
-    """window: snippets of --snippet-len steps anywhere in a demo (its episodes back to back; paper §5.1);
-    episode: a window inside one random episode, the whole episode when it is shorter (the authors' code)"""
-    snippet_len: int = 50
-    """steps per snippet (paper 50; the authors' code: at most 40, whole shorter episodes)"""
+    snippet_mode: Literal["window", "episode"] = "episode"
+    """episode: a window inside one random episode, the whole episode when it is shorter (the authors' code);
+    window: snippets of --snippet-len steps anywhere in a demo, its episodes back to back (paper §5.1)"""
+    snippet_len: int = 40
+    """steps per snippet, at most (the authors' code 40; paper §5.1: 50)"""
     reward_steps: int = 10000
     """Adam steps per ensemble member"""
     reward_batch_size: int = 64
@@ -98,14 +98,17 @@ class Args:
     """reuse a saved reward ensemble (a run's reward_model.pt) and skip reward learning (None: learn one)"""
 
     # the RL reward (paper §5.1)
-    rl_reward: Literal["demo_std", "running_std", "authors"] = "demo_std"
-    """demo_std: mean_k r_k/std_k with std_k over the demo states, fixed after reward learning;
-    running_std: each member divided by the running std of its RL-time outputs, clipped to +-10, then the mean (the
-    authors' normalisation); authors: as running_std but only the last member / K, as the released code computed it"""
+    rl_reward: Literal["running_std", "authors", "demo_std"] = "running_std"
+    """running_std: each member divided by the running std of its RL-time outputs, clipped to +-10, then the mean
+    (paper §5.1 "normalized by their standard deviation", the authors' running normalisation); authors: as
+    running_std but only the last member / K, as the released code computed it; demo_std: mean_k r_k/std_k with
+    std_k over the demo states, fixed after reward learning"""
     ctrl_cost: float = 0.1
-    """control penalty weight c in r - c*sum(a^2) (default: the env's own Gym ctrl_cost_weight)"""
-    ctrl_action: Literal["applied", "raw"] = "applied"
-    """action the control penalty sees: the clipped action the env applied, or the raw Gaussian sample (the authors')"""
+    """control penalty weight c in r - c*sum(a^2) (the authors' code: 0.1 in every env; the Gym weights: HalfCheetah
+    0.1, Hopper 0.001, Ant 0.5)"""
+    ctrl_action: Literal["raw", "applied"] = "raw"
+    """action the control penalty sees: the raw Gaussian sample, exploration noise included (the authors' code), or
+    the clipped action the env applied (Gym's)"""
 
     # PPO on the learned reward (paper §5.1: Baselines defaults, equal to CleanRL ppo_continuous_action's)
     total_timesteps: int = 1_000_000
@@ -159,13 +162,7 @@ def env_from_argv(argv, default):
 
 def env_defaults(env_id):
     """The defaults that depend on the env, so that --help shows the values a run uses."""
-    defaults = {"demos": os.path.join(REPO_DIR, "demos", f"{env_id}.npz")}
-    try:
-        with gym.make(env_id, **ENV_KWARGS.get(env_id, {})) as probe:
-            defaults["ctrl_cost"] = float(getattr(probe.unwrapped, "_ctrl_cost_weight", 0.0))
-    except Exception:
-        pass  # an unknown env is reported by run()
-    return defaults
+    return {"demos": os.path.join(REPO_DIR, "demos", f"{env_id}.npz")}
 
 
 class UserError(Exception):

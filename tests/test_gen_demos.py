@@ -65,8 +65,8 @@ def test_mujoco_run_folder_checkpoints_and_cleanrl_tags(tiny_demo_file):
 
 
 def test_seed_reproduces_and_schedule_does_not_change_training(tmp_path):
-    """The rollouts use their own env and RNG: every 1st update, or every 2nd plus update 1
-    (--checkpoint-update-1), the same demos come out."""
+    """The rollouts use their own env and RNG: every 1st update, or every 2nd plus update 1 (the default
+    --checkpoint-update-1), the same demos come out."""
     dense = run_script(
         "gen_demos_ppo.py",
         *TINY_PPO,
@@ -85,7 +85,6 @@ def test_seed_reproduces_and_schedule_does_not_change_training(tmp_path):
         "2",
         "--num-checkpoints",
         "2",
-        "--checkpoint-update-1",
         "--out",
         str(tmp_path / "sparse.npz"),
         cwd=tmp_path,
@@ -192,3 +191,81 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path):
         np.testing.assert_array_equal(f["obs"][: first_ptr[-1]], first_obs)
     missing = run_script("gen_demos_ppo.py", *TINY_PPO, "--run-name", "nope", "--resume", cwd=tmp_path)
     assert missing.returncode != 0 and "no checkpoint runs/nope/checkpoint.pt" in missing.stderr
+
+
+# ---- Atari Grand Challenge human demos (paper App. F) ----
+def _agc_dataset(root, game, scores, frames=10):
+    """A tiny dataset in the Atari Grand Challenge layout: trajectories/<game>/<id>.txt and screens/<game>/<id>/<n>.png.
+    scores: {id: (final score, ends in a game over)}."""
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    for traj_id, (score, terminal) in scores.items():
+        os.makedirs(root / "trajectories" / game, exist_ok=True)
+        rows = [f"{n},0,{score if n == frames - 1 else 0},{terminal and n == frames - 1},0" for n in range(frames)]
+        (root / "trajectories" / game / f"{traj_id}.txt").write_text(
+            "id: x\nframe,reward,score,terminal,action\n" + "\n".join(rows) + "\n"
+        )
+        screens = root / "screens" / game / str(traj_id)
+        os.makedirs(screens)
+        for n in range(frames):
+            Image.fromarray(rng.integers(0, 256, (210, 160, 3), dtype=np.uint8)).save(screens / f"{n}.png")
+
+
+def test_agc_selection_and_frames_follow_the_paper(tmp_path):
+    from PIL import Image
+
+    import trex_atari as ta
+
+    scores = {i: (10.0 * i, True) for i in range(1, 13)}
+    scores.update({13: (5.0, False), 14: (30.0, True)})  # 13 never reached game over; 14 repeats 3's score
+    _agc_dataset(tmp_path / "agc", "pinball", scores)
+    out = tmp_path / "human.npz"
+    env = "VideoPinballNoFrameskip-v4"
+    result = run_script("gen_demos_ppo.py", "--env", env, "--agc-dir", str(tmp_path / "agc"), "--out", str(out), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    demos = ta.load_demos(str(out), env)
+    assert [d.name for d in demos] == [str(i) for i in range(1, 13)]  # 13 (no game over) and 14 (a repeated score) dropped
+    assert [d.true_return for d in demos] == [10.0 * i for i in range(1, 13)]
+    assert all(d.frames.shape == (2, 84, 84) for d in demos)  # 10 emulator frames: 2 agent steps of 4
+    screens = tmp_path / "agc" / "screens" / "pinball" / "1"
+    pair = np.maximum(*[np.asarray(Image.open(screens / f"{n}.png")) for n in (6, 7)])  # frames 4k+2, 4k+3 for k = 1
+    np.testing.assert_array_equal(demos[0].frames[1], ta.WarpFrame(gym_screen_env()).observation(pair))
+
+
+def gym_screen_env():
+    import gymnasium as gym
+
+    class Screen(gym.Env):
+        observation_space = gym.spaces.Box(0, 255, (210, 160, 3), np.uint8)
+
+    return Screen()
+
+
+@pytest.mark.parametrize(
+    "case, expected",
+    [
+        ("no dataset", "has no trajectories/pinball/ and screens/pinball/"),
+        ("too few", "5 usable trajectories with distinct scores, the paper's selection needs 12"),
+        ("bad header", "is not an Atari Grand Challenge trajectory"),
+        ("missing screens", "the screens of this game are incomplete"),
+        ("not an agc game", "the Atari Grand Challenge has no BreakoutNoFrameskip-v4"),
+    ],
+)
+def test_bad_agc_dataset_is_one_clear_error(tmp_path, case, expected):
+    root, env = tmp_path / "agc", "VideoPinballNoFrameskip-v4"
+    if case != "no dataset":
+        _agc_dataset(root, "pinball", {i: (float(i), True) for i in range(1, (6 if case == "too few" else 13))}, frames=8)
+    if case == "bad header":
+        (root / "trajectories" / "pinball" / "3.txt").write_text("id: x\nscore\n1\n")
+    if case == "missing screens":
+        os.remove(root / "screens" / "pinball" / "4" / "6.png")
+    if case == "not an agc game":
+        env = "BreakoutNoFrameskip-v4"
+    result = run_script(
+        "gen_demos_ppo.py", "--env", env, "--agc-dir", str(root), "--out", str(tmp_path / "o.npz"), cwd=tmp_path
+    )
+    assert result.returncode == 1
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
+    assert not (tmp_path / "o.npz").exists() and not (tmp_path / "o.npz.tmp").exists()

@@ -261,9 +261,7 @@ def test_help_shows_the_defaults_of_the_chosen_env(tmp_path):
     assert result.returncode == 0, result.stderr
     help_text = " ".join(result.stdout.split())
     assert "Hopper-v5.npz" in help_text and "HalfCheetah-v5.npz" not in help_text
-    assert "(default: 0.001)" in help_text  # Hopper's own Gym control weight
-    args = tm.Args(env="Hopper-v5", **tm.env_defaults("Hopper-v5"))
-    assert args.ctrl_cost == 0.001 and os.path.exists(args.demos)
+    assert os.path.exists(tm.Args(env="Hopper-v5", **tm.env_defaults("Hopper-v5")).demos)
 
 
 class _NullWriter:
@@ -430,7 +428,7 @@ def test_tiny_end_to_end_run_writes_results_and_reloadable_artefacts(tmp_path, t
     ):
         assert key in results
     assert results["algo"] == "trex" and results["num_demos"] == 8 and results["total_timesteps"] == 2048
-    assert results["ctrl_cost"] == 0.1  # HalfCheetah's own Gym weight
+    assert results["ctrl_cost"] == 0.1  # the authors' weight
     assert set(results["reward"]) >= {"val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout"}
     assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "mean_distance", "std_distance"}
     assert (run_dir / "extrapolation.png").stat().st_size > 1000
