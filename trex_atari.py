@@ -106,6 +106,9 @@ class Args:
     # which are CleanRL ppo_atari's but for 9 envs, 50M steps and a clip range annealed to 0
     total_timesteps: int = 50_000_000
     """PPO agent steps (the paper's "50M"; 4 frames each)"""
+    anneal_timesteps: Optional[int] = None
+    """agent steps over which the learning rate and clip range anneal to 0 (None: --total-timesteps); a run shorter
+    than this is the first part of a longer run's schedule, e.g. 2M steps of the paper's 50M"""
     num_envs: int = 9
     """parallel envs (the authors used 9)"""
     num_steps: int = 128
@@ -798,6 +801,7 @@ def train_ppo(reward_net, mask, args, device, run_dir, writer):
     batch_size = int(args.num_envs * args.num_steps)
     minibatch_size = int(batch_size // args.num_minibatches)
     num_iterations = args.total_timesteps // batch_size
+    anneal_iterations = (args.anneal_timesteps or args.total_timesteps) // batch_size  # T-REX: a schedule's prefix
 
     # env setup
     # SAME_STEP autoreset: the step that ends an episode returns the reset observation, and the final one in
@@ -848,7 +852,7 @@ def train_ppo(reward_net, mask, args, device, run_dir, writer):
     # CleanRL's switches stay at its defaults, the authors' Baselines PPO: anneal_lr, norm_adv, clip_vloss on, no target_kl
     for iteration in range(first_iteration, num_iterations + 1):
         # Annealing the rate
-        frac = 1.0 - (iteration - 1.0) / num_iterations
+        frac = 1.0 - (iteration - 1.0) / anneal_iterations  # T-REX: CleanRL anneals over num_iterations
         lrnow = frac * args.learning_rate
         optimizer.param_groups[0]["lr"] = lrnow
         clip_coef = frac * args.clip_coef  # T-REX: the authors' Baselines PPO anneals the clip range too (CleanRL: fixed)
@@ -1059,6 +1063,11 @@ def run(args):
     enduro = args.enduro_mode
     if args.min_snippet_len < 1 or args.max_snippet_len <= args.min_snippet_len:
         raise UserError("need 1 <= --min-snippet-len < --max-snippet-len")
+    if args.anneal_timesteps is not None and args.anneal_timesteps < args.total_timesteps:
+        raise UserError(
+            f"--anneal-timesteps {args.anneal_timesteps} is below --total-timesteps {args.total_timesteps}: the learning "
+            "rate would turn negative; anneal over at least the whole run"
+        )
     if min(args.num_pairs, args.num_val_pairs, args.reward_steps, args.reward_batch_size) < 1:
         raise UserError("--num-pairs, --num-val-pairs, --reward-steps and --reward-batch-size must be at least 1")
 

@@ -306,6 +306,7 @@ def test_a_reward_model_that_fails_to_load_leaves_no_run_folder(tiny_atari_demos
         (["--env", "Hopper-v5"], "is not an Atari env"),
         (["--env", "Pacman3000-v9"], "unknown env"),
         (["--env", "AsterixNoFrameskip-v4", "--demos", "nope.npz"], "demo file 'nope.npz' not found"),
+        (["--total-timesteps", "2000", "--anneal-timesteps", "1000"], "--anneal-timesteps 1000 is below"),
     ],
 )
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
@@ -335,9 +336,10 @@ class ConstantReward(torch.nn.Module):
         return torch.zeros(len(x))
 
 
-def test_each_game_is_logged_with_its_own_learned_return(tmp_path):
-    """r_hat = 0 gives sigmoid(0) = 1/2 a step, so every logged game's learned return is half its length."""
-    args = ta.Args(env=ENV, total_timesteps=1024, num_envs=2, num_steps=128, save_every=10**9)
+def test_each_game_is_logged_with_its_own_learned_return_and_a_schedule_prefix_anneals_partly(tmp_path):
+    """r_hat = 0 gives sigmoid(0) = 1/2 a step, so every logged game's learned return is half its length. The 4 updates
+    are the first quarter of a 16-update schedule (--anneal-timesteps)."""
+    args = ta.Args(env=ENV, total_timesteps=1024, anneal_timesteps=4096, num_envs=2, num_steps=128, save_every=10**9)
     writer = ta.SummaryWriter(str(tmp_path))
     ta.train_ppo(ConstantReward(), ta.MASKS["Breakout"], args, torch.device("cpu"), str(tmp_path), writer)
     writer.close()
@@ -347,6 +349,8 @@ def test_each_game_is_logged_with_its_own_learned_return(tmp_path):
     assert len(learned) == len(lengths) == len(events.Scalars("charts/episodic_return")) >= 2
     assert [e.step for e in learned] == [e.step for e in lengths]
     assert [e.value for e in learned] == [0.5 * e.value for e in lengths]
+    lr = [e.value for e in events.Scalars("charts/learning_rate")]
+    np.testing.assert_allclose(lr, args.learning_rate * (1 - np.arange(4) / 16), rtol=1e-6)
 
 
 def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
