@@ -98,11 +98,11 @@ class Args:
     """reuse a saved reward ensemble (a run's reward_model.pt) and skip reward learning (None: learn one)"""
 
     # the RL reward (paper §5.1)
-    rl_reward: Literal["running_std", "authors", "demo_std"] = "running_std"
-    """running_std: each member divided by the running std of its RL-time outputs, clipped to +-10, then the mean
-    (paper §5.1 "normalized by their standard deviation", the authors' running normalisation); authors: as
-    running_std but only the last member / K, as the released code computed it; demo_std: mean_k r_k/std_k with
-    std_k over the demo states, fixed after reward learning"""
+    rl_reward: Literal["authors", "running_std", "demo_std"] = "authors"
+    """authors: the released code's reward, which produced the paper's numbers: each member divided by the running
+    std of its RL-time outputs and clipped to +-10, but only the last member / K returned; running_std: the same
+    normalisation with the real mean over members (paper §5.1: "the average of the ensemble"); demo_std:
+    mean_k r_k/std_k with std_k over the demo states, fixed after reward learning"""
     ctrl_cost: float = 0.1
     """control penalty weight c in r - c*sum(a^2) (the authors' code: 0.1 in every env; the Gym weights: HalfCheetah
     0.1, Hopper 0.001, Ant 0.5)"""
