@@ -169,3 +169,22 @@ def test_table5_pools_every_rollout_of_a_cell_and_refuses_mixed_configurations(t
     _results(tmp_path, "c", policy={"distances": [1.0]}, args={"seed": 3, "run_name": "c", "ctrl_cost": 0.5})
     result = run_script("docs/collect_results.py", "--table5", str(tmp_path), cwd=tmp_path)
     assert result.returncode == 1 and "differ in --ctrl-cost" in result.stderr
+
+
+# ---- benchmarks/reward_features.py ----
+def test_reward_features_finds_the_one_feature_a_reward_reads(tmp_path):
+    import torch
+
+    import trex_mujoco as tm
+
+    ensemble = tm.RewardEnsemble(11, 2, seed=0)
+    with torch.no_grad():
+        ensemble.weights[0][:, :5] = 0.0  # Hopper: r_k reads only the velocities ...
+        ensemble.weights[0][:, 6:] = 0.0  # ... and of those only x_vel (index 5)
+    path = tmp_path / "reward_model.pt"
+    tm.save_reward_model(str(path), ensemble, "Hopper-v5", 11)
+    result = run_script("benchmarks/reward_features.py", str(path), "--env", "Hopper-v5", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    features = json.loads(result.stdout)
+    assert features["share_x_vel"] == 1.0 and features["share_positions"] == 0.0
+    assert abs(features["corr_r_hat_x_vel"]) > 0.5
