@@ -4,6 +4,7 @@
     python docs/collect_results.py runs/BreakoutNoFrameskip-v4__trex__gt__1 \
         --true-reward-run runs/gen_demos__BreakoutNoFrameskip-v4__1
     python docs/collect_results.py --table5 runs docs/results   # paper Table 5 from every run folder in them
+    python docs/collect_results.py --noise runs noise_study.png   # the noise study (paper §5.3): distance vs correctness
 
 For each run: results.json and extrapolation.png (Atari: also attention.png) are copied, and
 learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
@@ -185,9 +186,46 @@ def table5(folders):
     print(f"\nT-REX beats the best demo in {len(beats)} of {len(cells)} cells (paper: 6 of 8)")
 
 
+def noise_study(folders, out):
+    """Paper §5.3, Fig. 5 (left): T-REX distance against total order correctness, one point per noise level (--noise-swaps;
+    the true ranking is level 0) with the mean over its runs and a 95 % interval, beside every run."""
+    levels = {}  # (env, stage, swaps) -> [(correctness, mean distance)]
+    for folder in folders:
+        for name in sorted(os.listdir(folder)):
+            path = os.path.join(folder, name, "results.json")
+            r = json.load(open(path)) if os.path.exists(path) else {}
+            if r.get("algo") == "trex" and r.get("policy") and r.get("ranking") in ("gt", "noisy"):
+                swaps = r["noise_swaps"] if r["ranking"] == "noisy" else 0
+                levels.setdefault((r["env"], r["stage"], swaps), []).append(
+                    (r["total_order_correctness"], r["policy"]["mean_distance"])
+                )
+    if not levels:
+        sys.exit("error: no finished T-REX runs with --ranking gt or noisy in " + ", ".join(folders))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    print("| env | stage | swaps | runs | total order correctness (mean) | distance: mean ± 95 % interval |")
+    print("|---|---|---|---|---|---|")
+    for (env, stage, swaps), runs in sorted(levels.items()):
+        correctness, distance = np.array(runs).T
+        half = 1.96 * distance.std(ddof=1) / np.sqrt(len(runs)) if len(runs) > 1 else float("nan")
+        print(f"| {env} | {stage} | {swaps} | {len(runs)} | {correctness.mean():.3f} | {distance.mean():.2f} ± {half:.2f} |")
+        ax.scatter(correctness, distance, color="0.7", s=12)
+        ax.errorbar(correctness.mean(), distance.mean(), yerr=0 if np.isnan(half) else half, fmt="o", color="C0", capsize=3)
+    ax.set_xlabel("total order correctness")
+    ax.set_ylabel("forward distance")
+    ax.set_title("T-REX under ranking noise (grey: each run; blue: mean, 95 % interval)")
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    print(f"wrote {out}")
+
+
 def main(argv):
     if argv[:1] == ["--table5"]:
         table5(argv[1:] or ["runs"])
+        return
+    if argv[:1] == ["--noise"]:
+        folders = [a for a in argv[1:] if not a.endswith(".png")] or ["runs"]
+        noise_study(folders, next((a for a in argv[1:] if a.endswith(".png")), "noise_study.png"))
         return
     true_reward_run = None
     if "--true-reward-run" in argv:  # Atari: draw PPO on the true reward (gen_demos_ppo.py's run) beside T-REX

@@ -188,3 +188,17 @@ def test_reward_features_finds_the_one_feature_a_reward_reads(tmp_path):
     features = json.loads(result.stdout)
     assert features["share_x_vel"] == 1.0 and features["share_positions"] == 0.0
     assert abs(features["corr_r_hat_x_vel"]) > 0.5
+
+
+def test_noise_study_groups_runs_by_level(tmp_path):
+    _results(tmp_path, "g1", policy={"mean_distance": 4.0}, noise_swaps=0, total_order_correctness=1.0)
+    _results(tmp_path, "g2", policy={"mean_distance": 6.0}, noise_swaps=0, total_order_correctness=1.0)
+    for i, (c, d) in enumerate([(0.9, 2.0), (0.8, 1.0)]):
+        _results(tmp_path, f"n{i}", ranking="noisy", noise_swaps=4, total_order_correctness=c, policy={"mean_distance": d})
+    _results(tmp_path, "bco", algo="bco", policy={"mean_distance": 9.0})
+    out = tmp_path / "noise.png"
+    result = run_script("docs/collect_results.py", "--noise", str(tmp_path), str(out), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "| Hopper-v5 | 1 | 0 | 2 | 1.000 | 5.00 ± 1.96 |" in result.stdout  # 1.96 * std(4, 6) / sqrt(2)
+    assert "| Hopper-v5 | 1 | 4 | 2 | 0.850 | 1.50 ± 0.98 |" in result.stdout
+    assert out.exists()
