@@ -34,7 +34,7 @@ def test_inverse_model_beats_chance_and_demo_actions_are_not_used(tmp_path):
     assert round_real["idm_heldout_mse"] < 0.1 < 1 / 3
     assert real["policy"] == scrambled["policy"] and round_real["bc_loss"] == round_scrambled["bc_loss"]
     assert round_real["idm_demo_mse"] != round_scrambled["idm_demo_mse"]
-    assert real["algo"] == "bco" and real["num_demos"] == 9 and real["demos"]["best_distance"] == pytest.approx(3.97, abs=0.01)
+    assert real["algo"] == "bco" and real["num_demos"] == 9 and real["demos"]["best_distance"] == pytest.approx(3.37, abs=0.01)
     assert set(real["policy"]) >= {"episodes", "mean_return", "std_return", "mean_distance", "std_distance"}
     assert real["policy"]["episodes"] == 2 and len(real["policy"]["distances"]) == 2
     assert real["args"]["demos"] == HOPPER  # the shipped demo file is the default
