@@ -185,9 +185,9 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path):
         first_obs, first_ptr = f["obs"], f["traj_ptr"]
     resumed = run_script("gen_demos_ppo.py", *common, "--num-checkpoints", "3", "--resume", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
-    assert "resumed at update 5 with 2 demos" in resumed.stdout
+    assert "resumed at update 5 with 3 demos" in resumed.stdout  # updates 1, 2, 4
     with np.load(tmp_path / "d.npz") as f:
-        assert f["traj_checkpoint"].tolist() == [2, 4, 6]
+        assert f["traj_checkpoint"].tolist() == [1, 2, 4, 6]
         np.testing.assert_array_equal(f["obs"][: first_ptr[-1]], first_obs)
     missing = run_script("gen_demos_ppo.py", *TINY_PPO, "--run-name", "nope", "--resume", cwd=tmp_path)
     assert missing.returncode != 0 and "no checkpoint runs/nope/checkpoint.pt" in missing.stderr
