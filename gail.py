@@ -503,7 +503,10 @@ class RunningMeanStd:
         self.count = 1e-4
 
     def update(self, x):
-        batch_mean, batch_var, batch_count = x.mean(0), x.var(0), x.shape[0]
+        if x.shape[0] == 1:  # one env: the numbers the reductions below give, without their cost at every step
+            batch_mean, batch_var, batch_count = x[0], 0.0, 1
+        else:
+            batch_mean, batch_var, batch_count = x.mean(0), x.var(0), x.shape[0]
         delta = batch_mean - self.mean
         total = self.count + batch_count
         self.mean = self.mean + delta * batch_count / total
@@ -596,7 +599,8 @@ def train_gail(expert_obs, expert_actions, atari, args, device, run_dir, writer)
         # obs normalisation by hand (VecNormalize's), so that D sees the raw observation
         obs_rms = RunningMeanStd((obs_dim,))
     obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
-    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    # foreach: one call for all tensors, the same numbers as the per-tensor default, less Python per step
+    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)
     disc_optimizer = optim.Adam(disc.parameters(), lr=args.disc_lr)  # GAIL
     return_rms = RunningMeanStd(())  # MuJoCo: VecNormalize's reward scaling, by hand
     expert_obs_t = torch.as_tensor(expert_obs, device=device)  # GAIL

@@ -331,7 +331,10 @@ class RunningMeanStd:
         self.count = 1e-4
 
     def update(self, x):
-        batch_mean, batch_var, batch_count = x.mean(0), x.var(0), x.shape[0]
+        if x.shape[0] == 1:  # one env: the numbers the reductions below give, without their cost at every step
+            batch_mean, batch_var, batch_count = x[0], 0.0, 1
+        else:
+            batch_mean, batch_var, batch_count = x.mean(0), x.var(0), x.shape[0]
         delta = batch_mean - self.mean
         total = self.count + batch_count
         self.mean = self.mean + delta * batch_count / total
@@ -613,7 +616,8 @@ def train(args, run_name, writer, resume_path):
         discounted_return = np.zeros(args.num_envs)
         # episode statistics counted here (CleanRL: RecordEpisodeStatistics)
         episode_return, episode_length = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64)
-    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    # foreach: one call for all tensors, the same numbers as the per-tensor default, less Python per step
+    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)
 
     # storage setup (Atari: uint8 frames, a quarter of the memory of float32, and integer actions)
     obs = torch.zeros(

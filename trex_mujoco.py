@@ -560,7 +560,10 @@ class RunningMeanStd:
         self.count = 1e-4
 
     def update(self, x):
-        batch_mean, batch_var, batch_count = x.mean(0), x.var(0), x.shape[0]
+        if x.shape[0] == 1:  # one env: the numbers the reductions below give, without their cost at every step
+            batch_mean, batch_var, batch_count = x[0], 0.0, 1
+        else:
+            batch_mean, batch_var, batch_count = x.mean(0), x.var(0), x.shape[0]
         delta = batch_mean - self.mean
         total = self.count + batch_count
         self.mean = self.mean + delta * batch_count / total
@@ -664,7 +667,8 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
     minibatch_size = batch_size // args.num_minibatches
     num_iterations = args.total_timesteps // batch_size
     agent = Agent(obs_dim, act_dim)
-    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    # foreach: one call for all tensors, the same numbers as the per-tensor default, less Python per step
+    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)
     # obs and return normalisation by hand (VecNormalize), so that r_hat sees the raw observation
     obs_rms, return_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())
     learned_reward = LearnedReward(ensemble, args.rl_reward, args.ctrl_cost)  # T-REX

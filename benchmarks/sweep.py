@@ -1,15 +1,20 @@
-"""Run a grid of the repository's experiments (paper Table 5, the noise study of §5.3) here or as SLURM job arrays.
+"""Run a grid of the repository's experiments (paper Table 5, the noise study of §5.3, the Atari games of Table 1 at
+the paper's budget) here or as SLURM job arrays.
 
     python benchmarks/sweep.py table5 --workers 2                          # every Table 5 run, two at a time
     python benchmarks/sweep.py table5 --envs Hopper-v5 --stages 1 --dry-run  # only list the commands
     python benchmarks/sweep.py noise --slurm                               # sbatch job arrays, submitted if sbatch exists
     python docs/collect_results.py --table5 runs                           # the table, from the results.json files
+    python benchmarks/sweep.py atari --games BreakoutNoFrameskip-v4 --workers 3   # 5e7 steps x 3 seeds, on a GPU
+    python docs/collect_results.py --atari runs                            # Table 1: the best of the 3 seeds
 
 Each run is one command line of a top-level script, writing runs/<run_name>/ under the current directory, as the
 scripts do. A run that already has results.json is skipped and one with a checkpoint.pt continues with --resume, so
 the same command finishes a sweep that was killed. As in the authors' experiments, the PPO seeds of a cell share one
 reward ensemble per reward seed: a first wave learns the ensembles (trex_mujoco.py --reward-only), a second runs PPO
-on them (--reward-model). Table 5 has 25 trials per cell (5 PPO seeds x 5 evaluation rollouts).
+on them (--reward-model). Table 5 has 25 trials per cell (5 PPO seeds x 5 evaluation rollouts). The atari grid does
+the same per game: one reward net, then 3 PPO seeds of trex_atari.py's default 5e7 agent steps on it, each scored over
+30 games (paper Table 1 reports the best seed); trex_atari.py uses the GPU when there is one.
 """
 
 import os
@@ -26,33 +31,47 @@ import tyro
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STAGES = {"HalfCheetah-v5": (1, 2, 3), "Hopper-v5": (1, 2, 3), "Ant-v5": (1, 2)}  # paper §5.1
+ATARI_GAMES = [  # paper Table 1
+    f"{game}NoFrameskip-v4"
+    for game in ("BeamRider", "Breakout", "Enduro", "Hero", "Pong", "Qbert", "Seaquest", "SpaceInvaders")
+]
 # the files in a run folder from which each script continues with --resume (bco.py has no long phase to continue)
-RESUME_FROM = {"trex_mujoco.py": ("checkpoint.pt", "reward_model.pt"), "gail.py": ("checkpoint.pt",)}
+RESUME_FROM = {
+    "trex_mujoco.py": ("checkpoint.pt", "reward_model.pt"),
+    "trex_atari.py": ("checkpoint.pt", "reward_model.pt"),
+    "gail.py": ("checkpoint.pt",),
+}
 
 
 @dataclass
 class Args:
-    grid: tyro.conf.Positional[Literal["table5", "noise"]] = "table5"
+    grid: tyro.conf.Positional[Literal["table5", "noise", "atari"]] = "table5"
     """table5: T-REX (true and, on stage 1, time-ordered ranking), BCO and GAIL in every cell of paper Table 5;
-    noise: T-REX on --noise-env stage 1 with noisy rankings (paper §5.3)"""
+    noise: T-REX on --noise-env stage 1 with noisy rankings (paper §5.3); atari: T-REX on each of --games with
+    trex_atari.py's defaults (the paper's 5e7 agent steps)"""
     envs: list[str] = field(default_factory=lambda: list(STAGES))
     """MuJoCo envs of the grid"""
     stages: list[int] = field(default_factory=lambda: [1, 2, 3])
     """paper stages of the grid (Ant-v5 has 1 and 2)"""
     reward_seeds: list[int] = field(default_factory=lambda: [1, 2])
     """table5: reward ensembles per stage-1 cell, to show the reward-seed variance (later stages: the first only);
-    noise: runs per noise level, each with its own ensemble"""
+    noise: runs per noise level, each with its own ensemble; atari: the first only, one reward net per game"""
     ppo_seeds: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5])
     """table5: PPO seeds on each reward ensemble (paper: 5 PPO runs per cell; the time-ordered row: the first only)"""
     baseline_seeds: list[int] = field(default_factory=lambda: [1])
     """table5: BCO and GAIL seeds per cell"""
     noise_env: str = "Hopper-v5"
     """noise: the env of the noise study (paper §5.3: Hopper)"""
+    games: list[str] = field(default_factory=lambda: list(ATARI_GAMES))
+    """atari: the games, each needing demos/<game>.npz (paper Table 1's eight)"""
+    atari_seeds: list[int] = field(default_factory=lambda: [1, 2, 3])
+    """atari: PPO seeds on each game's reward net (paper Table 1: the best of 3 seeds, 30 games each)"""
     noise_swaps: list[int] = field(default_factory=lambda: [0, 2, 4, 8, 15, 30])
     """noise: random adjacent swaps of the true order per level, 0 = the true order (on stage 1's 9 demos, total
     order correctness from 1.0 down to about 0.65; each run records its own in results.json)"""
     extra_args: str = ""
-    """appended to every command, e.g. "--total-timesteps 200000" for a quick pass over the grid"""
+    """appended to every command, e.g. --extra-args="--total-timesteps 200000" for a quick pass over the grid (the "="
+    lets the value start with --)"""
     workers: int = 1
     """runs at a time on this machine; each gets OMP_NUM_THREADS = CPUs // workers unless it is set"""
     dry_run: bool = False
@@ -65,7 +84,8 @@ class Args:
     slurm_cpus: int = 2
     """--cpus-per-task of each array task"""
     sbatch_args: str = ""
-    """more sbatch options for both waves, e.g. "--partition=cpu --account=lab" """
+    """more sbatch options for both waves, written into the scripts as #SBATCH lines; give them with "=", e.g.
+    --sbatch-args="--partition=gpu --gres=gpu:1" """
 
 
 @dataclass
@@ -89,6 +109,16 @@ def expand(args):
             for seed in args.reward_seeds:
                 argv = ["trex_mujoco.py", "--env", env, "--stage", "1", *ranking, "--seed", str(seed)]
                 runs.append(Run(f"{env}__trex__s1__noisy{swaps}__{seed}", argv))
+    elif args.grid == "atari":
+        for env in args.games:
+            reward_seed = args.reward_seeds[0]
+            reward = Run(f"{env}__trex__gt__r{reward_seed}", ["trex_atari.py", "--env", env, "--seed", str(reward_seed)])
+            reward.argv.append("--reward-only")
+            runs.append(reward)
+            model = os.path.join("runs", reward.name, "reward_model.pt")
+            for seed in args.atari_seeds:
+                argv = ["trex_atari.py", "--env", env, "--seed", str(seed), "--reward-model", model]
+                runs.append(Run(f"{reward.name}__ppo{seed}", argv, needs=reward.name))
     else:
         for env in args.envs:
             for stage in [s for s in args.stages if s in STAGES.get(env, (1, 2, 3))]:
@@ -190,6 +220,7 @@ def sbatch_script(runs, job_name, args, python="python"):
         f"#SBATCH --cpus-per-task={args.slurm_cpus}",
         f"#SBATCH --time={args.slurm_time}",
         f"#SBATCH --output={os.path.abspath(os.path.join('runs', 'sweep_logs'))}/%x_%a.out",
+        *[f"#SBATCH {option}" for option in shlex.split(args.sbatch_args)],
         "# written by benchmarks/sweep.py; rerun it (or this script) to finish what a killed task left",
         "set -euo pipefail",
         f"cd {shlex.quote(os.getcwd())}",
@@ -243,7 +274,7 @@ def submit_slurm(runs, args):
     job_id = None
     for path in paths:
         dependency = [f"--dependency=afterany:{job_id}"] if job_id else []
-        cmd = ["sbatch", "--parsable", *shlex.split(args.sbatch_args), *dependency, path]
+        cmd = ["sbatch", "--parsable", *dependency, path]
         job_id = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().split(";")[0]
         print(f"submitted {path}: job {job_id}")
 
@@ -253,6 +284,12 @@ def main():
     unknown = [env for env in args.envs + [args.noise_env] if env not in STAGES]
     if unknown or args.workers < 1:
         sys.exit(f"error: unknown env {unknown[0]} (Table 5 has {', '.join(STAGES)})" if unknown else "error: --workers >= 1")
+    no_demos = [game for game in args.games if not os.path.exists(os.path.join(REPO, "demos", f"{game}.npz"))]
+    if args.grid == "atari" and no_demos:
+        sys.exit(
+            f"error: no demo file demos/{no_demos[0]}.npz ({len(no_demos)} of the games lack one); make it with "
+            f"python gen_demos_ppo.py --env {no_demos[0]}, or choose --games from those in demos/"
+        )
     runs = expand(args)
     if not runs:
         sys.exit("error: the grid is empty; check --envs and --stages")

@@ -5,6 +5,7 @@
         --true-reward-run runs/gen_demos__BreakoutNoFrameskip-v4__1
     python docs/collect_results.py --table5 runs docs/results   # paper Table 5 from every run folder in them
     python docs/collect_results.py --noise runs noise_study.png   # the noise study (paper §5.3): distance vs correctness
+    python docs/collect_results.py --atari runs                   # paper Table 1: T-REX's best seed per game
 
 For each run: results.json and extrapolation.png (Atari: also attention.png) are copied, and
 learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
@@ -36,6 +37,17 @@ PAPER = {
     ("Hopper-v5", 3): (7.95, 15.80),
     ("Ant-v5", 1): (1.56, 4.93),
     ("Ant-v5", 2): (54.64, 7.34),
+}
+# paper Table 1 (Atari score): best demo, average demo, T-REX (the best of 3 seeds, 30 games each)
+PAPER_ATARI = {
+    "BeamRiderNoFrameskip-v4": (1332, 686.0, 3335.7),
+    "BreakoutNoFrameskip-v4": (32, 14.5, 221.3),
+    "EnduroNoFrameskip-v4": (84, 39.8, 586.8),
+    "HeroNoFrameskip-v4": (13235, 6742.0, 0.0),
+    "PongNoFrameskip-v4": (-6, -15.6, -2.0),
+    "QbertNoFrameskip-v4": (800, 627.0, 32345.8),
+    "SeaquestNoFrameskip-v4": (600, 373.3, 747.3),
+    "SpaceInvadersNoFrameskip-v4": (600, 332.9, 1032.5),
 }
 
 
@@ -132,6 +144,19 @@ def collect_atari(run_dir, out, true_reward_run):
     )
 
 
+def run_folders(folders):
+    """Every run folder (one with a results.json) given, or directly inside one given, in name order."""
+    found = []
+    for folder in folders:
+        if os.path.exists(os.path.join(folder, "results.json")):
+            found.append(os.path.normpath(folder))
+        else:
+            found += [
+                os.path.join(folder, n) for n in os.listdir(folder) if os.path.exists(os.path.join(folder, n, "results.json"))
+            ]
+    return sorted(found, key=os.path.basename)
+
+
 # results.json args that may differ between the runs of one Table 5 cell
 PER_RUN_ARGS = {"seed", "run_name", "reward_model", "resume", "ranking", "reward_only", "capture_video"}
 
@@ -141,30 +166,33 @@ def table5(folders):
     rollout of every run (paper: 5 PPO runs x 5 rollouts), with the number of trials, beside the paper's numbers."""
     trials = {}  # (method, env, stage) -> distances
     best_demo, configs = {}, {}
-    for folder in folders:
-        for name in sorted(os.listdir(folder)):
-            path = os.path.join(folder, name, "results.json")
-            if not os.path.exists(path):
-                continue
-            r = json.load(open(path))
-            if r.get("policy") is None or r.get("stage") is None or "NoFrameskip" in r["env"]:
-                continue  # reward-only runs, --num-demos runs, Atari
-            method = {"bco": "BCO", "gail": "GAIL"}.get(
-                r["algo"], {"gt": "T-REX", "time": "T-REX (time-ordered)"}.get(r.get("ranking"))
+    for run_dir in run_folders(folders):
+        name = os.path.basename(run_dir)
+        r = json.load(open(os.path.join(run_dir, "results.json")))
+        if r.get("policy") is None or r.get("stage") is None or "NoFrameskip" in r["env"]:
+            continue  # reward-only runs, --num-demos runs, Atari
+        method = {"bco": "BCO", "gail": "GAIL"}.get(
+            r["algo"], {"gt": "T-REX", "time": "T-REX (time-ordered)"}.get(r.get("ranking"))
+        )
+        if method is None:
+            continue  # noisy rankings belong to the noise study
+        trials.setdefault((method, r["env"], r["stage"]), []).extend(r["policy"]["distances"])
+        first_demo = best_demo.setdefault((r["env"], r["stage"]), r["demos"]["best_distance"])
+        if r["demos"]["best_distance"] != first_demo:
+            sys.exit(
+                f"error: {name} ({r['env']} stage {r['stage']}) learned from other demos than an earlier run of its cell "
+                f"(best demo distance {r['demos']['best_distance']:.2f}, not {first_demo:.2f}): pass runs on one demo file"
             )
-            if method is None:
-                continue  # noisy rankings belong to the noise study
-            trials.setdefault((method, r["env"], r["stage"]), []).extend(r["policy"]["distances"])
-            best_demo[(r["env"], r["stage"])] = r["demos"]["best_distance"]
-            if r["algo"] == "trex":  # one T-REX configuration per cell: only the per-run options may differ
-                config = {k: v for k, v in r["args"].items() if k not in PER_RUN_ARGS}
-                first = configs.setdefault((r["env"], r["stage"]), (name, config))
-                differ = sorted(k for k in config.keys() | first[1].keys() if config.get(k) != first[1].get(k))
-                if differ:
-                    sys.exit(
-                        f"error: {name} and {first[0]} (T-REX, {r['env']} stage {r['stage']}) differ in "
-                        f"{', '.join('--' + k.replace('_', '-') for k in differ)}: pass folders of one configuration"
-                    )
+        if r["algo"] == "trex":  # one T-REX configuration per cell: only the per-run options may differ
+            config = {k: v for k, v in r["args"].items() if k not in PER_RUN_ARGS}
+            config["demos"] = r["demos"]  # the same trajectories, whatever the file's path
+            first = configs.setdefault((r["env"], r["stage"]), (name, config))
+            differ = sorted(k for k in config.keys() | first[1].keys() if config.get(k) != first[1].get(k))
+            if differ:
+                sys.exit(
+                    f"error: {name} and {first[0]} (T-REX, {r['env']} stage {r['stage']}) differ in "
+                    f"{', '.join('--' + k.replace('_', '-') for k in differ)}: pass folders of one configuration"
+                )
     cells = sorted(best_demo, key=lambda cell: (list(PAPER).index(cell) if cell in PAPER else len(PAPER), cell))
     print("| method | " + " | ".join(f"{env} stage {stage}" for env, stage in cells) + " |")
     print("|---" * (len(cells) + 1) + "|")
@@ -219,9 +247,40 @@ def noise_study(folders, out):
     print(f"wrote {out}")
 
 
+def atari_table(folders):
+    """Paper Table 1 from results.json files alone: per game and PPO budget, each seed's mean score over its evaluation
+    games and the best of them (the paper reports the best of 3 seeds), beside our demos and the paper's numbers."""
+    games = {}  # (env, agent steps) -> [(seed, mean score)], demos
+    for folder in folders:
+        for name in sorted(os.listdir(folder)):
+            path = os.path.join(folder, name, "results.json")
+            r = json.load(open(path)) if os.path.exists(path) else {}
+            if r.get("algo") == "trex" and r.get("policy") and "NoFrameskip" in r.get("env", ""):
+                entry = games.setdefault((r["env"], r["total_timesteps"]), ([], r["demos"]))
+                entry[0].append((r["seed"], r["policy"]["mean_return"], r["policy"]["episodes"]))
+    if not games:
+        sys.exit("error: no finished Atari T-REX runs (results.json with a policy) in " + ", ".join(folders))
+    print(
+        "| game | agent steps | seeds: mean score (games) | T-REX, best seed | best / average demo "
+        "| paper: best / average demo, T-REX |"
+    )
+    print("|---|---|---|---|---|---|")
+    for (env, steps), (seeds, demos) in sorted(games.items()):
+        per_seed = ", ".join(f"{seed}: {score:.1f} ({n})" for seed, score, n in sorted(seeds))
+        paper = PAPER_ATARI.get(env)
+        paper_cell = "—" if paper is None else f"{paper[0]:g} / {paper[1]:g}, {paper[2]:g}"
+        print(
+            f"| {env} | {steps:,} | {per_seed} | {max(score for _, score, _ in seeds):.1f} "
+            f"| {demos['best_return']:g} / {demos['mean_return']:.1f} | {paper_cell} |"
+        )
+
+
 def main(argv):
     if argv[:1] == ["--table5"]:
         table5(argv[1:] or ["runs"])
+        return
+    if argv[:1] == ["--atari"]:
+        atari_table(argv[1:] or ["runs"])
         return
     if argv[:1] == ["--noise"]:
         folders = [a for a in argv[1:] if not a.endswith(".png")] or ["runs"]

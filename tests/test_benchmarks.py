@@ -54,6 +54,23 @@ def test_noise_grid_levels_and_extra_args():
     assert all(r.argv[-2:] == ["--total-timesteps", "1000"] for r in runs)
 
 
+def test_atari_grid_runs_three_ppo_seeds_on_one_reward_per_game_and_needs_the_demo_files(tmp_path):
+    runs = sweep.expand(sweep.Args(grid="atari", games=["BreakoutNoFrameskip-v4", "PongNoFrameskip-v4"]))
+    rewards = [r for r in runs if r.needs is None]
+    assert [r.name for r in rewards] == ["BreakoutNoFrameskip-v4__trex__gt__r1", "PongNoFrameskip-v4__trex__gt__r1"]
+    assert all(r.argv[0] == "trex_atari.py" and "--reward-only" in r.argv for r in rewards)
+    for reward in rewards:
+        ppo = [r for r in runs if r.needs == reward.name]
+        assert sorted(_arg(r, "--seed") for r in ppo) == ["1", "2", "3"]  # paper Table 1: best of 3 seeds
+        assert {_arg(r, "--reward-model") for r in ppo} == {os.path.join("runs", reward.name, "reward_model.pt")}
+        assert all(_arg(r, "--env") == _arg(reward, "--env") and "--total-timesteps" not in r.argv for r in ppo)
+    result = run_script("benchmarks/sweep.py", "atari", "--games", "PongNoFrameskip-v4", "--dry-run", cwd=tmp_path)
+    assert result.returncode == 1 and result.stderr.strip().splitlines() == [
+        "error: no demo file demos/PongNoFrameskip-v4.npz (1 of the games lack one); make it with python "
+        "gen_demos_ppo.py --env PongNoFrameskip-v4, or choose --games from those in demos/"
+    ]
+
+
 # ---- skip and resume ----
 def test_finished_runs_are_skipped_and_killed_ones_resume(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -166,6 +183,15 @@ def test_table5_pools_every_rollout_of_a_cell_and_refuses_mixed_configurations(t
     rows = {line.split(" | ")[0].strip("| "): line for line in result.stdout.splitlines()}
     assert "4.00 (2.24), n=4, 2.0×" in rows["T-REX"] and "1.00 (0.00), n=1, 0.5×" in rows["BCO"]
     assert "T-REX beats the best demo in 1 of 1 cells" in result.stdout
+    # run folders can be given one by one; the demo file's path may differ, its trajectories may not
+    other = tmp_path / "other"
+    _results(other, "d", policy={"distances": [4.0]}, args={"seed": 4, "run_name": "d", "ctrl_cost": 0.1, "demos": "x.npz"})
+    result = run_script("docs/collect_results.py", "--table5", str(tmp_path), str(other / "d"), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "4.00 (2.00), n=5, 2.0×" in result.stdout
+    _results(other, "e", algo="bco", policy={"distances": [1.0]}, args={}, demos={"best_distance": 3.0})
+    result = run_script("docs/collect_results.py", "--table5", str(tmp_path), str(other / "e"), cwd=tmp_path)
+    assert result.returncode == 1 and "learned from other demos than an earlier run of its cell" in result.stderr
     _results(tmp_path, "c", policy={"distances": [1.0]}, args={"seed": 3, "run_name": "c", "ctrl_cost": 0.5})
     result = run_script("docs/collect_results.py", "--table5", str(tmp_path), cwd=tmp_path)
     assert result.returncode == 1 and "differ in --ctrl-cost" in result.stderr
@@ -202,3 +228,25 @@ def test_noise_study_groups_runs_by_level(tmp_path):
     assert "| Hopper-v5 | 1 | 0 | 2 | 1.000 | 5.00 ± 1.96 |" in result.stdout  # 1.96 * std(4, 6) / sqrt(2)
     assert "| Hopper-v5 | 1 | 4 | 2 | 0.850 | 1.50 ± 0.98 |" in result.stdout
     assert out.exists()
+
+
+def test_atari_table_reports_each_seed_and_the_best_per_game_and_budget(tmp_path):
+    def atari(name, seed, score, steps=50_000_000, policy=True):
+        os.makedirs(tmp_path / name)
+        r = {"env": "BreakoutNoFrameskip-v4", "algo": "trex", "seed": seed, "total_timesteps": steps}
+        r["demos"] = {"best_return": 29.0, "mean_return": 11.75}
+        r["policy"] = {"mean_return": score, "episodes": 30} if policy else None
+        (tmp_path / name / "results.json").write_text(json.dumps(r))
+
+    atari("reward", 1, 0.0, steps=0, policy=False)  # a --reward-only run: no row
+    for seed, score in ((1, 40.0), (2, 250.5), (3, 12.0)):
+        atari(f"ppo{seed}", seed, score)
+    atari("short", 1, 11.5, steps=2_000_000)
+    result = run_script("docs/collect_results.py", "--atari", str(tmp_path), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    rows = [line for line in result.stdout.splitlines() if line.startswith("| BreakoutNoFrameskip-v4")]
+    assert rows == [
+        "| BreakoutNoFrameskip-v4 | 2,000,000 | 1: 11.5 (30) | 11.5 | 29 / 11.8 | 32 / 14.5, 221.3 |",
+        "| BreakoutNoFrameskip-v4 | 50,000,000 | 1: 40.0 (30), 2: 250.5 (30), 3: 12.0 (30) | 250.5 | 29 / 11.8 "
+        "| 32 / 14.5, 221.3 |",
+    ]

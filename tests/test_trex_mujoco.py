@@ -252,6 +252,19 @@ def test_running_mean_std_matches_numpy():
     np.testing.assert_allclose(rms.normalize(data), np.clip((data - rms.mean) / np.sqrt(rms.var + 1e-8), -10, 10))
 
 
+def test_running_mean_std_of_one_env_gives_the_same_bits_as_the_batch_formula():
+    rng = np.random.default_rng(1)
+    for shape in ((17,), ()):
+        rms, mean, var, count = tm.RunningMeanStd(shape), np.zeros(shape), np.ones(shape), 1e-4
+        for _ in range(500):
+            x = rng.normal(2.0, 3.0, size=(1, *shape))
+            rms.update(x)
+            delta, total = x.mean(0) - mean, count + 1  # the parallel algorithm on a batch of one row
+            mean, var = mean + delta / total, (var * count + x.var(0) + delta**2 * count / total) / total
+            count = total
+        assert np.array_equal(rms.mean, mean) and np.array_equal(rms.var, var) and rms.count == count
+
+
 def test_make_env_applies_the_env_options():
     assert tm.make_env("Ant-v5")().observation_space.shape == (27,)  # Ant-v5 without contact forces
 
