@@ -250,3 +250,25 @@ def test_atari_table_reports_each_seed_and_the_best_per_game_and_budget(tmp_path
         "| BreakoutNoFrameskip-v4 | 50,000,000 | 1: 40.0 (30), 2: 250.5 (30), 3: 12.0 (30) | 250.5 | 29 / 11.8 "
         "| 32 / 14.5, 221.3 |",
     ]
+
+
+# ---- benchmarks/atari_stack_padding.py ----
+def test_stack_padding_scores_life_starts_with_zeros_and_with_the_first_frame_repeated(tiny_atari_demos, monkeypatch, capsys):
+    import torch
+
+    spec = importlib.util.spec_from_file_location("padding", os.path.join(REPO, "benchmarks", "atari_stack_padding.py"))
+    padding = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(padding)
+
+    class DarkOldestFrame(torch.nn.Module):  # r_hat = -10 x mean brightness of the oldest frame: 0 on a zero frame
+        def forward(self, x):
+            return -10.0 * x[:, 0].mean((1, 2))
+
+    monkeypatch.setattr(padding.ta, "load_reward_model", lambda *a: DarkOldestFrame())
+    monkeypatch.setattr(sys, "argv", ["atari_stack_padding.py", "net.pt", "--demos", str(tiny_atari_demos)])
+    padding.main()
+    out = json.loads(capsys.readouterr().out)
+    assert out["games"] == 5 and out["life_starts"] == 5 * 5  # Breakout: 5 lives in each full game
+    zero, repeated = out["life_start_zero_padded"], out["life_start_first_frame_repeated"]
+    assert zero[:3] == [0.5, 0.5, 0.5] and zero[3] == repeated[3]  # 3, 2, 1 zero frames, then none
+    assert max(repeated) < 0.5 and out["per_life_lost_zero_padded"] > out["per_life_lost_first_frame_repeated"]
