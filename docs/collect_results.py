@@ -6,6 +6,7 @@
     python docs/collect_results.py --table5 runs docs/results   # paper Table 5 from every run folder in them
     python docs/collect_results.py --noise runs noise_study.png   # the noise study (paper §5.3): distance vs correctness
     python docs/collect_results.py --atari runs                   # paper Table 1: T-REX's best seed per game
+    python docs/collect_results.py --atari-demos                  # each shipped Atari demo file beside the authors'
 
 For each run: results.json and extrapolation.png (Atari: also attention.png) are copied, and
 learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
@@ -15,6 +16,7 @@ return. An Atari run whose PPO is still going gets its curve so far
 and a row marked "in progress".
 """
 
+import csv
 import json
 import os
 import shutil
@@ -275,9 +277,40 @@ def atari_table(folders):
         )
 
 
+def atari_demo_table():
+    """Each shipped Atari demo file's scores (the 12 demos, the held-out extrapolation set) beside the authors' demo
+    scores per checkpoint (the scoreA/scoreB columns of their label CSV) and paper Table 1's best and average demo."""
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    print(
+        "| game | our 12 demos: range, mean | our extrapolation set: range, mean (games) "
+        "| the authors' 12 demos: range, mean | paper Table 1: best, average demo |"
+    )
+    print("|---|---|---|---|---|")
+    for env, paper in PAPER_ATARI.items():
+        path = os.path.join(repo, "demos", f"{env}.npz")
+        if not os.path.exists(path):
+            continue
+        with np.load(path) as f:
+            scores, held_out = f["episode_return"], f["episode_extrapolation"]
+        demos, extra = scores[~held_out], scores[held_out]
+        game = env.split("NoFrameskip")[0].lower()
+        labels = os.path.join(repo, "reference", "icml2019_trex", f"{game}_human_rankings.csv")
+        authors = {}
+        for row in csv.DictReader(open(labels)):
+            authors[row["A"]], authors[row["B"]] = float(row["scoreA"]), float(row["scoreB"])
+        a = np.array(list(authors.values()))
+        print(
+            f"| {env} | {demos.min():g}..{demos.max():g}, {demos.mean():.1f} | {extra.min():g}..{extra.max():g}, "
+            f"{extra.mean():.1f} ({len(extra)}) | {a.min():g}..{a.max():g}, {a.mean():.1f} | {paper[0]:g}, {paper[1]:g} |"
+        )
+
+
 def main(argv):
     if argv[:1] == ["--table5"]:
         table5(argv[1:] or ["runs"])
+        return
+    if argv[:1] == ["--atari-demos"]:
+        atari_demo_table()
         return
     if argv[:1] == ["--atari"]:
         atari_table(argv[1:] or ["runs"])

@@ -219,6 +219,41 @@ def test_authors_reward_rises_with_the_score_of_shipped_demos():
 
 
 # ---- demo files: replay, cache, frames form, divergence ----
+SHIPPED_ATARI = sorted(
+    f for f in os.listdir(os.path.join(REPO, "demos")) if "NoFrameskip-v4" in f and not f.endswith(".frames.npz")
+)
+
+
+@pytest.mark.parametrize("name", SHIPPED_ATARI)
+def test_every_shipped_atari_demo_file_replays_to_its_recorded_scores(name):
+    """Each game of a shipped replay-form file regenerates its recorded score: the first and the last game here from
+    scratch, every game through load_demos (which replays the file, or reads the frames a replay cached beside it)."""
+    env_id = name.split("_")[0].removesuffix(".npz")
+    path = os.path.join(REPO, "demos", name)
+    with np.load(path) as f:
+        ptr, seeds, actions, scores = f["episode_ptr"], f["episode_seed"], f["actions"], f["episode_return"]
+    for e in (0, len(seeds) - 1):
+        frames, score = ta.replay_episode(env_id, seeds[e], actions[ptr[e] : ptr[e + 1]])
+        assert score == scores[e] and len(frames) == ptr[e + 1] - ptr[e] + 1
+    demos = ta.load_demos(path, env_id)
+    assert sorted(d.true_return for d in demos) == sorted(scores.tolist())
+
+
+@pytest.mark.parametrize("name", [n for n in SHIPPED_ATARI if "_" not in n])
+def test_each_shipped_game_has_a_mask_that_hides_rows_with_content(name):
+    """The game's MASKS entry zeroes its rows in every frame of a stack, and those rows show something (score,
+    lives, ...) in the game's real frames; the rest of the screen is untouched."""
+    env_id = name.removesuffix(".npz")
+    top, bottom = ta.MASKS[ta.game_of(env_id)]
+    frames = ta.load_demos(os.path.join(REPO, "demos", name), env_id)[-1].frames
+    stacks = frames[ta.stack_indices(np.arange(len(frames)))]
+    x = ta.preprocess(stacks, (top, bottom), "cpu")
+    hidden = np.concatenate([stacks[:, :, :top], stacks[:, :, 84 - bottom :]], axis=2)
+    assert hidden.size and (hidden != hidden[:1]).any()  # the masked rows change during the game
+    assert not x[:, :, :top].any() and not x[:, :, 84 - bottom :].any()
+    assert torch.equal(x[:, :, top : 84 - bottom], torch.as_tensor(stacks[:, :, top : 84 - bottom]).float() / 255.0)
+
+
 def test_replay_reproduces_the_recorded_scores_and_caches(tiny_atari_demos, tmp_path):
     path = tmp_path / "demos.npz"
     path.write_bytes(open(tiny_atari_demos, "rb").read())
