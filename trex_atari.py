@@ -1105,6 +1105,7 @@ def run(args):
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     lengths = np.array([len(d.frames) for d in train_demos])
     val_pairs = sample_pairs(lengths, ranked_pairs, args.num_val_pairs, args, enduro, np.random.default_rng([args.seed, 2]))
+    phase_s, phase_start = {"demos": time.time() - t0}, time.time()  # wall-clock seconds of each phase, this process
     if net is None:
         net, val_accuracy = learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, device, writer)
         save_reward_model(reward_path, net, args.env)
@@ -1114,9 +1115,11 @@ def run(args):
         if reward_source != reward_path:
             save_reward_model(reward_path, net, args.env)
     net.eval()
+    phase_s["reward"], phase_start = time.time() - phase_start, time.time()
     reward_metrics = evaluate_reward(
         net, demos, val_accuracy, mask, device, run_dir, writer, args.env, ranking, args.attention_maps
     )
+    phase_s["reward_evaluation"], phase_start = time.time() - phase_start, time.time()
     rho = reward_metrics["spearman_heldout"]
     rho_state = reward_metrics["spearman_heldout_per_state"]
     print(
@@ -1133,7 +1136,9 @@ def run(args):
         agent, total_steps = train_ppo(net, mask, args, device, run_dir, writer)
         policy = {"env": args.env, "agent": agent.state_dict(), "obs_rms": None}  # Atari: no observation normalisation
         save_atomic(os.path.join(run_dir, "policy.pt"), lambda p: torch.save(policy, p))
+        phase_s["ppo"], phase_start = time.time() - phase_start, time.time()
         policy_metrics = evaluate_policy(agent, args.env, args.eval_episodes, args.seed * 1000 + EVAL_SEED_OFFSET, device)
+        phase_s["policy_evaluation"] = time.time() - phase_start
         writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
         print(
             f"policy: score {policy_metrics['mean_return']:.1f} +- {policy_metrics['std_return']:.1f} over "
@@ -1154,6 +1159,7 @@ def run(args):
         "policy": policy_metrics,
         "total_timesteps": total_steps,
         "wall_time_s": time.time() - t0,
+        "phase_wall_time_s": phase_s,
         "command": command,
         "args": vars(args),
     }

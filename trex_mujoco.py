@@ -1007,6 +1007,7 @@ def run(args):
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     reward_path = os.path.join(run_dir, "reward_model.pt")
     reward_source = args.reward_model or (reward_path if args.resume and os.path.exists(reward_path) else None)
+    phase_s, phase_start = {"demos": time.time() - t0}, time.time()  # wall-clock seconds of each phase, this process
     if reward_source is None:
         # the stacked reward nets run on torch's default threads: every core (OMP_NUM_THREADS limits them)
         ensemble, val_accuracies = learn_reward(train_demos, ranks, obs_dim, args, writer)
@@ -1029,6 +1030,7 @@ def run(args):
         val_accuracies = pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
         if reward_source != reward_path:
             save_reward_model(reward_path, ensemble, args.env, obs_dim)
+    phase_s["reward"], phase_start = time.time() - phase_start, time.time()
     reward_metrics = evaluate_reward(
         ensemble,
         demos,
@@ -1040,6 +1042,7 @@ def run(args):
         args.ranking,
         args.seed * 1000 + EVAL_SEED_OFFSET,
     )
+    phase_s["reward_evaluation"], phase_start = time.time() - phase_start, time.time()
     m = reward_metrics
     heldout = "n/a" if m["spearman_heldout"] is None else f"{m['spearman_heldout']:.3f}"
     print(
@@ -1053,12 +1056,14 @@ def run(args):
     if not args.reward_only:
         agent, obs_rms, total_steps = train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer)
         save_policy(os.path.join(run_dir, "policy.pt"), agent, obs_rms, args.env)
+        phase_s["ppo"], phase_start = time.time() - phase_start, time.time()
         video = os.path.join(run_dir, "videos", "eval.gif") if args.capture_video else None
         if video:
             os.environ.setdefault("MUJOCO_GL", "egl")
         policy_metrics = evaluate_policy(
             agent, obs_rms, args.env, args.eval_episodes, args.seed * 1000 + EVAL_SEED_OFFSET, video
         )
+        phase_s["policy_evaluation"] = time.time() - phase_start
         writer.add_scalar("eval/mean_distance", policy_metrics["mean_distance"], total_steps)
         writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
         print(
@@ -1086,6 +1091,7 @@ def run(args):
         "ctrl_cost": args.ctrl_cost,
         "total_timesteps": total_steps,
         "wall_time_s": time.time() - t0,
+        "phase_wall_time_s": phase_s,
         "command": command,
         "args": vars(args),
     }

@@ -416,6 +416,9 @@ def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
     results = json.loads((run_dir / "results.json").read_text())
     assert results["algo"] == "trex" and results["env"] == ENV and results["num_demos"] == 3
     assert set(results) >= {"env", "algo", "seed", "policy", "total_timesteps", "wall_time_s", "command", "args"}
+    phases = results["phase_wall_time_s"]  # every phase timed, together within the run's wall-clock
+    assert list(phases) == ["demos", "reward", "reward_evaluation", "ppo", "policy_evaluation"]
+    assert all(t > 0 for t in phases.values()) and sum(phases.values()) <= results["wall_time_s"]
     assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "returns"}
     assert set(results["reward"]) >= {
         "val_accuracy",
