@@ -683,6 +683,7 @@ def run(args):
         "policy": policy_metrics,
         "total_timesteps": int(args.pre_steps + args.iterations * int(args.alpha * args.pre_steps)),
         "wall_time_s": time.time() - t0,
+        "cpu_time_s": time.process_time(),  # all threads of this process: the CPU cost, however many runs shared the cores
         "command": command,
         "args": vars(args),
     }

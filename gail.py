@@ -938,6 +938,7 @@ def run(args):
         "policy": policy_metrics,
         "total_timesteps": total_steps,
         "wall_time_s": time.time() - t0,
+        "cpu_time_s": time.process_time(),  # all threads of this process: the CPU cost, however many runs shared the cores
         "command": command,
         "args": vars(args),
     }

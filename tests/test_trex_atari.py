@@ -419,6 +419,7 @@ def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
     phases = results["phase_wall_time_s"]  # every phase timed, together within the run's wall-clock
     assert list(phases) == ["demos", "reward", "reward_evaluation", "ppo", "policy_evaluation"]
     assert all(t > 0 for t in phases.values()) and sum(phases.values()) <= results["wall_time_s"]
+    assert results["cpu_time_s"] > 0
     assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "returns"}
     assert set(results["reward"]) >= {
         "val_accuracy",

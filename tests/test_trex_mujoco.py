@@ -445,6 +445,7 @@ def test_tiny_end_to_end_run_writes_results_and_reloadable_artefacts(tmp_path, t
     phases = results["phase_wall_time_s"]  # every phase timed, together within the run's wall-clock
     assert list(phases) == ["demos", "reward", "reward_evaluation", "ppo", "policy_evaluation"]
     assert all(t > 0 for t in phases.values()) and sum(phases.values()) <= results["wall_time_s"]
+    assert results["cpu_time_s"] > 0
     assert set(results["reward"]) >= {"val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout"}
     assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "mean_distance", "std_distance"}
     assert (run_dir / "extrapolation.png").stat().st_size > 1000
