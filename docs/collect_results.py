@@ -102,7 +102,7 @@ def mean_per_window(events, tag, window=500_000):
 def collect_atari(run_dir, out, true_reward_run):
     """Atari T-REX: paper Table 1 reports the mean score of the final policy (Breakout 221.3, best demo 32)."""
     for f in ("results.json", "extrapolation.png", "attention.png"):
-        if os.path.exists(os.path.join(run_dir, f)):
+        if os.path.exists(os.path.join(run_dir, f)) and not os.path.samefile(run_dir, out):
             shutil.copy(os.path.join(run_dir, f), out)
     r = json.load(open(os.path.join(run_dir, "results.json")))
     events = EventAccumulator(run_dir).Reload()
@@ -348,7 +348,8 @@ def main(argv):
         out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", name)
         os.makedirs(out, exist_ok=True)
         for f in ("results.json", "extrapolation.png"):
-            shutil.copy(os.path.join(run_dir, f), out)
+            if not os.path.samefile(run_dir, out):  # a folder already in docs/results: only the tables
+                shutil.copy(os.path.join(run_dir, f), out)
         r = json.load(open(os.path.join(run_dir, "results.json")))
         events = EventAccumulator(run_dir).Reload()
         title = f"{r['env']} stage {r['stage']}, seed {r['seed']}"
