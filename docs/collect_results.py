@@ -29,17 +29,20 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
-# paper Table 5 (forward distance): best demo and T-REX, per (env, stage)
+# paper Table 5 (forward distance, mean of 25 trials) per (env, stage): best demo, T-REX, T-REX (time-ordered), BCO, GAIL
 PAPER = {
-    ("HalfCheetah-v5", 1): (12.52, 46.90),
-    ("HalfCheetah-v5", 2): (44.98, 61.56),
-    ("HalfCheetah-v5", 3): (89.87, 143.40),
-    ("Hopper-v5", 1): (3.70, 15.13),
-    ("Hopper-v5", 2): (5.40, 10.10),
-    ("Hopper-v5", 3): (7.95, 15.80),
-    ("Ant-v5", 1): (1.56, 4.93),
-    ("Ant-v5", 2): (54.64, 7.34),
+    ("HalfCheetah-v5", 1): (12.52, 46.90, 51.39, 7.71, 7.39),
+    ("HalfCheetah-v5", 2): (44.98, 61.56, 54.90, 23.59, 8.42),
+    ("HalfCheetah-v5", 3): (89.87, 143.40, 154.67, 57.13, 26.28),
+    ("Hopper-v5", 1): (3.70, 15.13, 10.66, 3.52, 8.09),
+    ("Hopper-v5", 2): (5.40, 10.10, 11.41, 4.41, 10.99),
+    ("Hopper-v5", 3): (7.95, 15.80, 11.17, 4.58, 12.63),
+    ("Ant-v5", 1): (1.56, 4.93, 5.55, 1.06, 0.95),
+    ("Ant-v5", 2): (54.64, 7.34, 1.28, 26.56, 5.84),
 }
+METHODS = ("T-REX", "T-REX (time-ordered)", "BCO", "GAIL")  # in PAPER's order after the best demo
+
+
 # paper Table 1 (Atari score): best demo, average demo, T-REX (the best of 3 seeds, 30 games each)
 PAPER_ATARI = {
     "BeamRiderNoFrameskip-v4": (1332, 686.0, 3335.7),
@@ -203,7 +206,7 @@ def table5(folders):
         + " | ".join(f"{best_demo[c]:.2f} / {PAPER.get(c, (float('nan'),))[0]:.2f}" for c in cells)
         + " |"
     )
-    for method in ("T-REX", "T-REX (time-ordered)", "BCO", "GAIL"):
+    for i, method in enumerate(METHODS):
         row = []
         for cell in cells:
             d = trials.get((method, *cell))
@@ -211,9 +214,11 @@ def table5(folders):
                 "—" if d is None else f"{np.mean(d):.2f} ({np.std(d):.2f}), n={len(d)}, {np.mean(d) / best_demo[cell]:.1f}×"
             )
         print(f"| {method} | " + " | ".join(row) + " |")
-    print("| T-REX, paper | " + " | ".join(f"{PAPER[c][1]:.2f}" if c in PAPER else "—" for c in cells) + " |")
-    beats = [c for c in cells if ("T-REX", *c) in trials and np.mean(trials[("T-REX", *c)]) > best_demo[c]]
-    print(f"\nT-REX beats the best demo in {len(beats)} of {len(cells)} cells (paper: 6 of 8)")
+        paper = [f"{PAPER[c][i + 1]:.2f} ({PAPER[c][i + 1] / PAPER[c][0]:.1f}×)" if c in PAPER else "—" for c in cells]
+        print(f"| {method}, paper | " + " | ".join(paper) + " |")
+    ran = [c for c in cells if ("T-REX", *c) in trials]
+    beats = [c for c in ran if np.mean(trials[("T-REX", *c)]) > best_demo[c]]
+    print(f"\nT-REX beats the best demo in {len(beats)} of the {len(ran)} cells it ran in (paper: 6 of 8)")
 
 
 def noise_study(folders, out):
@@ -358,7 +363,7 @@ def main(argv):
             ("charts/episodic_return", "true return", r["demos"]["best_return"], "return_curve.png"),
         ):
             plot_learning_curve(events, tag, label, best, title, os.path.join(out, png))
-        paper_demo, paper_trex = PAPER.get((r["env"], r["stage"]), (float("nan"), float("nan")))
+        paper_demo, paper_trex = PAPER.get((r["env"], r["stage"]), (float("nan"),) * 5)[:2]
         p, d = r["policy"], r["demos"]
         print(
             f"| {r['env']} | {r['stage']} | {r['seed']} | {d['best_distance']:.2f} / {paper_demo:.2f} "
