@@ -143,7 +143,8 @@ def test_sbatch_task_runs_resumes_or_skips_its_command(tmp_path, monkeypatch, le
 def test_slurm_writes_two_waves_and_says_how_to_submit_without_sbatch(tmp_path):
     env = dict(os.environ, PATH=os.path.dirname(sys.executable))  # no sbatch on PATH
     result = subprocess.run(
-        [sys.executable, os.path.join(REPO, "benchmarks", "sweep.py"), "table5", "--envs", "Ant-v5", "--slurm"],
+        [sys.executable, os.path.join(REPO, "benchmarks", "sweep.py"), "table5", "--envs", "Ant-v5", "--slurm"]
+        + ["--sbatch-args=--partition=cpu --account=lab", "--extra-args=--total-timesteps 1000"],
         cwd=tmp_path,
         env=env,
         capture_output=True,
@@ -154,6 +155,9 @@ def test_slurm_writes_two_waves_and_says_how_to_submit_without_sbatch(tmp_path):
     assert "#SBATCH --array=0-7" in first.read_text()  # Ant: 3 + 1 rewards (stage 1: 2 + time-ordered), 4 baselines
     assert "#SBATCH --array=0-15" in second.read_text()  # 5 + 5 + 1 PPO runs at stage 1, 5 at stage 2
     assert "sbatch --dependency=afterany:$jid" in result.stdout
+    for script, tasks in ((first.read_text(), 8), (second.read_text(), 16)):  # options as #SBATCH lines, extra args on each
+        assert "#SBATCH --partition=cpu\n#SBATCH --account=lab\n" in script
+        assert script.count("--total-timesteps 1000") == tasks
 
 
 def test_unknown_env_is_one_clear_error(tmp_path):
