@@ -179,14 +179,17 @@ def run_local(runs, workers):
     failed, finished, started = set(), 0, {}
 
     def execute(run):
+        """The run's exit status and seconds from its start (a submitted run may wait for a free worker)."""
+        start = time.time()
         with open(os.path.join("runs", "sweep_logs", f"{run.name}.log"), "a") as log:
-            return subprocess.run(command(run), stdout=log, stderr=subprocess.STDOUT, env=env).returncode
+            returncode = subprocess.run(command(run), stdout=log, stderr=subprocess.STDOUT, env=env).returncode
+        return returncode, time.time() - start
 
     with ThreadPoolExecutor(workers) as pool:
         while todo or started:
             for run in [r for r in todo if r.needs is None or os.path.exists(os.path.join("runs", r.needs, "results.json"))]:
                 todo.remove(run)
-                started[pool.submit(execute, run)] = (run, time.time())
+                started[pool.submit(execute, run)] = run
             for run in [r for r in todo if r.needs in failed]:
                 todo.remove(run)
                 failed.add(run.name)
@@ -195,14 +198,15 @@ def run_local(runs, workers):
                 break
             done, _ = wait(started, return_when=FIRST_COMPLETED)
             for future in done:
-                run, t0 = started.pop(future)
+                run = started.pop(future)
                 finished += 1
-                ok = future.result() == 0
+                returncode, seconds = future.result()
+                ok = returncode == 0
                 if not ok:
                     failed.add(run.name)
                 print(
                     f"[{finished}/{finished + len(started) + len(todo)}] {run.name}: "
-                    f"{'done' if ok else 'FAILED, see runs/sweep_logs/' + run.name + '.log'} ({time.time() - t0:.0f} s)",
+                    f"{'done' if ok else 'FAILED, see runs/sweep_logs/' + run.name + '.log'} ({seconds:.0f} s)",
                     flush=True,
                 )
     for run in todo:  # a reward run outside the grid that has not finished
