@@ -112,8 +112,8 @@ def expand(args):
     elif args.grid == "atari":
         for env in args.games:
             reward_seed = args.reward_seeds[0]
-            reward = Run(f"{env}__trex__gt__r{reward_seed}", ["trex_atari.py", "--env", env, "--seed", str(reward_seed)])
-            reward.argv.append("--reward-only")
+            reward_argv = ["trex_atari.py", "--env", env, "--seed", str(reward_seed), "--reward-only"]
+            reward = Run(f"{env}__trex__gt__r{reward_seed}", reward_argv)
             runs.append(reward)
             model = os.path.join("runs", reward.name, "reward_model.pt")
             for seed in args.atari_seeds:

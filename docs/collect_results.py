@@ -225,15 +225,13 @@ def noise_study(folders, out):
     """Paper §5.3, Fig. 5 (left): T-REX distance against total order correctness, one point per noise level (--noise-swaps;
     the true ranking is level 0) with the mean over its runs and a 95 % interval, beside every run."""
     levels = {}  # (env, stage, swaps) -> [(correctness, mean distance)]
-    for folder in folders:
-        for name in sorted(os.listdir(folder)):
-            path = os.path.join(folder, name, "results.json")
-            r = json.load(open(path)) if os.path.exists(path) else {}
-            if r.get("algo") == "trex" and r.get("policy") and r.get("ranking") in ("gt", "noisy"):
-                swaps = r["noise_swaps"] if r["ranking"] == "noisy" else 0
-                levels.setdefault((r["env"], r["stage"], swaps), []).append(
-                    (r["total_order_correctness"], r["policy"]["mean_distance"])
-                )
+    for run_dir in run_folders(folders):
+        r = json.load(open(os.path.join(run_dir, "results.json")))
+        if r.get("algo") == "trex" and r.get("policy") and r.get("ranking") in ("gt", "noisy"):
+            swaps = r["noise_swaps"] if r["ranking"] == "noisy" else 0
+            levels.setdefault((r["env"], r["stage"], swaps), []).append(
+                (r["total_order_correctness"], r["policy"]["mean_distance"])
+            )
     if not levels:
         sys.exit("error: no finished T-REX runs with --ranking gt or noisy in " + ", ".join(folders))
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -258,13 +256,11 @@ def atari_table(folders):
     """Paper Table 1 from results.json files alone: per game and PPO budget, each seed's mean score over its evaluation
     games and the best of them (the paper reports the best of 3 seeds), beside our demos and the paper's numbers."""
     games = {}  # (env, agent steps) -> [(seed, mean score)], demos
-    for folder in folders:
-        for name in sorted(os.listdir(folder)):
-            path = os.path.join(folder, name, "results.json")
-            r = json.load(open(path)) if os.path.exists(path) else {}
-            if r.get("algo") == "trex" and r.get("policy") and "NoFrameskip" in r.get("env", ""):
-                entry = games.setdefault((r["env"], r["total_timesteps"]), ([], r["demos"]))
-                entry[0].append((r["seed"], r["policy"]["mean_return"], r["policy"]["episodes"]))
+    for run_dir in run_folders(folders):
+        r = json.load(open(os.path.join(run_dir, "results.json")))
+        if r.get("algo") == "trex" and r.get("policy") and "NoFrameskip" in r.get("env", ""):
+            entry = games.setdefault((r["env"], r["total_timesteps"]), ([], r["demos"]))
+            entry[0].append((r["seed"], r["policy"]["mean_return"], r["policy"]["episodes"]))
     if not games:
         sys.exit("error: no finished Atari T-REX runs (results.json with a policy) in " + ", ".join(folders))
     print(

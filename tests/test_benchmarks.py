@@ -277,3 +277,14 @@ def test_stack_padding_scores_life_starts_with_zeros_and_with_the_first_frame_re
     zero, repeated = out["life_start_zero_padded"], out["life_start_first_frame_repeated"]
     assert zero[:3] == [0.5, 0.5, 0.5] and zero[3] == repeated[3]  # 3, 2, 1 zero frames, then none
     assert max(repeated) < 0.5 and out["per_life_lost_zero_padded"] > out["per_life_lost_first_frame_repeated"]
+
+
+def test_atari_demo_table_reads_each_shipped_file_beside_the_authors_scores(tmp_path):
+    result = run_script("docs/collect_results.py", "--atari-demos", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    rows = {line.split(" | ")[0].strip("| "): line for line in result.stdout.splitlines()[2:]}
+    # shipped Breakout: demos 0..29 (mean 11.75), 51 extrapolation games; the authors' label CSV: 0..32, mean 14.5
+    assert (
+        rows["BreakoutNoFrameskip-v4"]
+        == "| BreakoutNoFrameskip-v4 | 0..29, 11.8 | 6..44, 20.1 (51) | 0..32, 14.5 | 32, 14.5 |"
+    )
