@@ -17,7 +17,7 @@ import random
 import sys
 import time
 from dataclasses import dataclass
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 # The frame resize is two small matmuls per step; OpenBLAS threads waking for each made env steps up to
 # 20x slower when other jobs share the cores. Set before numpy loads.
@@ -35,6 +35,7 @@ import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 import torch.optim as optim  # noqa: E402
 import tyro  # noqa: E402
+from ale_py.vector_env import AtariVectorEnv  # noqa: E402
 from gymnasium.wrappers import FrameStackObservation  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
@@ -111,6 +112,9 @@ class Args:
     than this is the first part of a longer run's schedule, e.g. 2M steps of the paper's 50M"""
     num_envs: int = 9
     """parallel envs (the authors used 9)"""
+    vector_env: Literal["gymnasium", "ale"] = "gymnasium"
+    """PPO's envs: our gymnasium stack (the authors' Baselines wrappers) or ale-py's C++ AtariVectorEnv, for many
+    cores or a GPU (the same frames; no-op and FIRE starts differ, see AleVectorGames)"""
     num_steps: int = 128
     """steps per env per rollout"""
     learning_rate: float = 2.5e-4
@@ -315,6 +319,51 @@ def make_env(env_id, training):
         return FrameStackObservation(WarpFrame(env), 4)
 
     return thunk
+
+
+class AleVectorGames(gym.vector.VectorWrapper):
+    """--vector-env ale: ale-py's C++ AtariVectorEnv (its own threads), reporting like our stack: a lost life ends the
+    learner's episode and the game goes on; each finished game's true score comes as final_info["game_return"].
+    Differences from our stack (benchmarks/atari_ppo_sps.py measures them): gray before the max-pool, so pixels that
+    change between a step's last two frames can differ; no-op starts from ale-py's RNG; FIRE pressed once at a game's
+    start and not after a lost life; stacks zero-padded after a reset."""
+
+    @staticmethod
+    def rom_name(env_id):
+        return "".join("_" + c.lower() if c.isupper() else c for c in game_of(env_id)).lstrip("_")  # space_invaders
+
+    def __init__(self, env_id, num_envs):
+        super().__init__(
+            AtariVectorEnv(
+                self.rom_name(env_id),
+                num_envs,
+                num_threads=min(num_envs, os.cpu_count() or 1),
+                autoreset_mode="SameStep",
+                noop_max=30,
+                life_loss_info=True,
+                reward_clipping=False,
+                repeat_action_probability=0.0,
+            )
+        )
+        self.lives, self.game_return = np.zeros(num_envs, np.int64), np.zeros(num_envs)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.lives, self.game_return[:] = info["lives"].copy(), 0.0
+        return obs, info
+
+    def step(self, actions):
+        obs, reward, terminations, truncations, info = self.env.step(actions)
+        self.game_return += reward
+        life_lost = terminations & (info["lives"] < self.lives)  # the game goes on: obs is the true next state
+        game_over = (terminations | truncations) & ~life_lost
+        if life_lost.any():  # ale-py's final_obs is meant for resets
+            info["final_obs"] = np.where(life_lost[:, None, None, None], obs, info["final_obs"])
+        if game_over.any():
+            info["final_info"] = {"game_return": self.game_return.copy(), "_game_return": game_over}
+        self.game_return[game_over] = 0.0
+        self.lives = info["lives"].copy()
+        return obs, reward, terminations, truncations, info
 
 
 # ---- Demonstrations (paper §5.2 "Demonstrations": 12 PPO checkpoints, one full episode each) ----
@@ -807,11 +856,14 @@ def train_ppo(reward_net, mask, args, device, run_dir, writer):
     # SAME_STEP autoreset: the step that ends an episode returns the reset observation, and the final one in
     # infos["final_obs"], as CleanRL's loop assumes (gymnasium 1.x's default, NEXT_STEP, adds a step that is no
     # transition). Envs in subprocesses pay only when there are cores to spare.
-    vector_env = gym.vector.AsyncVectorEnv if (os.cpu_count() or 1) > 4 else gym.vector.SyncVectorEnv
-    envs = vector_env(
-        [make_env(args.env, training=True) for _ in range(args.num_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-    )
+    if args.vector_env == "ale":  # T-REX: an option, ale-py's vector env
+        envs = AleVectorGames(args.env, args.num_envs)
+    else:
+        vector_env = gym.vector.AsyncVectorEnv if (os.cpu_count() or 1) > 4 else gym.vector.SyncVectorEnv
+        envs = vector_env(
+            [make_env(args.env, training=True) for _ in range(args.num_envs)],
+            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+        )
     assert isinstance(envs.single_action_space, gym.spaces.Discrete), "only discrete action space is supported"
 
     agent = AtariAgent(envs.single_action_space.n).to(device)

@@ -5,6 +5,7 @@ with our env stack (the Baselines wrappers of the authors' code).
     python benchmarks/atari_ppo_sps.py --updates 5
 """
 
+import json
 import os
 import sys
 import tempfile
@@ -20,7 +21,8 @@ import torch  # noqa: E402
 import tyro  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+REPO_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO_DIR)
 import trex_atari as ta  # noqa: E402
 
 
@@ -35,7 +37,10 @@ class Args:
     num_steps: int = 128
     """steps per env per update (trex_atari.py's default)"""
     compare_native: bool = True
-    """also step ale-py's AtariVectorEnv and compare its frames with our env stack"""
+    """also measure PPO on ale-py's AtariVectorEnv (--vector-env ale), and compare its frames and the reward's ranking
+    of 12 games with our env stack's"""
+    reward_model: str = os.path.join(REPO_DIR, "reference", "icml2019_trex", "breakout_progress_masking.params")
+    """the reward net that ranks the games on both stacks (the authors' Breakout net)"""
 
 
 class ZeroReward(torch.nn.Module):
@@ -45,10 +50,17 @@ class ZeroReward(torch.nn.Module):
         return torch.zeros(len(x), device=x.device)
 
 
-def ppo_sps(reward_net, args, updates):
+def ppo_sps(reward_net, args, updates, vector_env="gymnasium"):
     """Agent steps/s of trex_atari.train_ppo over `updates` PPO updates, in a throw-away run folder."""
     steps = updates * args.num_envs * args.num_steps
-    run_args = ta.Args(env=args.env, total_timesteps=steps, num_envs=args.num_envs, num_steps=args.num_steps, save_every=10**9)
+    run_args = ta.Args(
+        env=args.env,
+        total_timesteps=steps,
+        num_envs=args.num_envs,
+        num_steps=args.num_steps,
+        save_every=10**9,
+        vector_env=vector_env,
+    )
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     with tempfile.TemporaryDirectory() as run_dir:
         writer = SummaryWriter(run_dir)
@@ -61,35 +73,91 @@ def ppo_sps(reward_net, args, updates):
     return steps / seconds
 
 
-def compare_native(env_id, steps=300):
-    """Mean |difference| of the newest observed frame over one random action sequence (both without
-    no-op starts, so that the emulators stay in step), and single-env steps/s of each."""
+def lockstep_games(env_id, epsilons, max_steps):
+    """Games played in step on our env stack and on ale-py's AtariVectorEnv, both without no-op and FIRE starts so
+    that the emulators stay in step. Breakout's paddle follows the ball (read from RAM), with a random action at rate
+    epsilon, for games of different quality (other games: random actions). Returns each game's true score and frame
+    stacks on both, and the single-env steps/s of each."""
     import gymnasium as gym
-    from ale_py.vector_env import AtariVectorEnv
     from gymnasium.wrappers import FrameStackObservation
 
-    ours = FrameStackObservation(ta.WarpFrame(ta.FireReset(ta.MaxAndSkip(gym.make(env_id)))), 4)
-    native = AtariVectorEnv(
-        ta.game_of(env_id).lower(), num_envs=1, noop_max=0, reward_clipping=False, repeat_action_probability=0.0
+    games, t_ours, t_native, steps = [], 0.0, 0.0, 0
+    for g, epsilon in enumerate(epsilons):
+        ours = FrameStackObservation(ta.WarpFrame(ta.MaxAndSkip(gym.make(env_id))), 4)
+        native = ta.AtariVectorEnv(
+            ta.AleVectorGames.rom_name(env_id), 1, noop_max=0, use_fire_reset=False, reward_clipping=False, num_threads=1
+        )
+        ours.reset(seed=g)
+        native.reset(seed=g)
+        rng = np.random.default_rng(g)
+        scores, stacks_ours, stacks_native = np.zeros(2), [], []
+        for t in range(max_steps):
+            ram = ours.unwrapped.ale.getRAM()
+            if env_id.startswith("Breakout") and rng.random() >= epsilon:
+                ball_x, ball_y, paddle_x = int(ram[99]), int(ram[101]), int(ram[72])
+                action = 1 if ball_y == 0 or t % 20 == 0 else 2 if ball_x > paddle_x + 8 else 3 if ball_x < paddle_x + 4 else 0
+            else:
+                action = int(rng.integers(ours.action_space.n))
+            start = time.time()
+            obs, reward, term, trunc, _ = ours.step(action)
+            t_ours += time.time() - start
+            start = time.time()
+            obs_native, reward_native, term_native, trunc_native, _ = native.step(np.array([action]))
+            t_native += time.time() - start
+            scores += reward, reward_native[0]
+            stacks_ours.append(np.asarray(obs))
+            stacks_native.append(obs_native[0])
+            steps += 1
+            if term or trunc or term_native[0] or trunc_native[0]:
+                break
+        ours.close()
+        native.close()
+        games.append((scores, np.stack(stacks_ours), np.stack(stacks_native)))
+    return games, steps / t_ours, steps / t_native
+
+
+def compare_native(env_id, reward_model, max_steps=3000):
+    """Our env stack against ale-py's AtariVectorEnv (trex_atari.py --vector-env ale) on the same games: equal
+    frames and scores, and the reward net's ranking of the games on both."""
+    games, sps_ours, sps_native = lockstep_games(env_id, np.linspace(0.0, 0.9, 12), max_steps)
+    device = torch.device("cpu")
+    net = ta.load_reward_model(reward_model, env_id, device).eval()
+    mask = ta.MASKS.get(ta.game_of(env_id), (0, 0))
+    scores, sums, means, pixel_diffs, reward_diffs = [], [], [], [], []
+    for score, ours, native in games:
+        assert score[0] == score[1], f"the stacks played different games: scores {score}"
+        with torch.no_grad():
+            r_ours = torch.cat([net(ta.preprocess(ours[i : i + 512], mask, device)) for i in range(0, len(ours), 512)])
+            r_native = torch.cat([net(ta.preprocess(native[i : i + 512], mask, device)) for i in range(0, len(ours), 512)])
+        # from each game's 4th stack on: at a reset our stack repeats the first frame, ale-py pads with zeros
+        pixel_diffs.append(np.abs(ours[3:].astype(int) - native[3:].astype(int)).ravel())
+        reward_diffs.append((r_ours[3:] - r_native[3:]).abs().numpy())
+        scores.append(score[0])
+        sums.append((float(r_ours.sum()), float(r_native.sum())))
+        means.append((float(r_ours.mean()), float(r_native.mean())))
+    sums, means, pixel_diffs, reward_diffs = (
+        np.array(sums),
+        np.array(means),
+        np.concatenate(pixel_diffs),
+        np.concatenate(reward_diffs),
     )
-    ours.reset(seed=0)
-    native.reset(seed=0)
-    rng = np.random.default_rng(0)
-    diffs, t_ours, t_native = [], 0.0, 0.0
-    for _ in range(steps):
-        action = int(rng.integers(ours.action_space.n))
-        t = time.time()
-        obs_ours, _, term, trunc, _ = ours.step(action)
-        t_ours += time.time() - t
-        t = time.time()
-        obs_native, _, nterm, ntrunc, _ = native.step(np.array([action]))
-        t_native += time.time() - t
-        diffs.append(np.abs(obs_ours[-1].astype(int) - obs_native[0, -1].astype(int)).mean())
-        if term or trunc or nterm[0] or ntrunc[0]:
-            break
-    ours.close()
-    native.close()
-    return float(np.mean(diffs)), len(diffs) / t_ours, len(diffs) / t_native
+    return {
+        "games": len(games),
+        "scores": [float(x) for x in scores],
+        "pixels_differing": float((pixel_diffs > 0).mean()),
+        "mean_pixel_difference": float(pixel_diffs.mean()),
+        "max_pixel_difference": int(pixel_diffs.max()),
+        "mean_reward_difference_per_state": float(reward_diffs.mean()),
+        "max_reward_difference_per_state": float(reward_diffs.max()),
+        "summed_reward_ours": [round(float(x), 2) for x in sums[:, 0]],
+        "summed_reward_native": [round(float(x), 2) for x in sums[:, 1]],
+        "spearman_summed_ours_vs_native": ta.spearman(sums[:, 0], sums[:, 1]),
+        "spearman_summed_with_score": [ta.spearman(scores, sums[:, 0]), ta.spearman(scores, sums[:, 1])],
+        "spearman_mean_per_state_ours_vs_native": ta.spearman(means[:, 0], means[:, 1]),
+        "spearman_mean_per_state_with_score": [ta.spearman(scores, means[:, 0]), ta.spearman(scores, means[:, 1])],
+        "single_env_sps_ours": round(sps_ours, 1),
+        "single_env_sps_native": round(sps_native, 1),
+    }
 
 
 def main():
@@ -108,11 +176,28 @@ def main():
         f"(overhead {100 * (zero_sps / learned_sps - 1):.1f} %)"
     )
     if args.compare_native:
-        diff, ours, native = compare_native(args.env)
+        native_sps = ppo_sps(ta.RewardNet(), args, args.updates, vector_env="ale")
         print(
-            f"ale-py AtariVectorEnv vs our env stack: mean |pixel difference| {diff:.2f} / 255 over one random game; "
-            f"single-env steps/s: ours {ours:.0f}, native {native:.0f}"
+            f"learned reward, --vector-env ale   : {native_sps:7.1f} agent steps/s ({native_sps / learned_sps:.2f}x our stack)"
         )
+        result = compare_native(args.env, args.reward_model)
+        print(
+            f"ale-py AtariVectorEnv vs our env stack, {result['games']} games in step (scores "
+            f"{min(result['scores']):.0f}..{max(result['scores']):.0f}, equal on both): pixels differing "
+            f"{100 * result['pixels_differing']:.2f} % (ale-py grays before the max-pool), mean |difference| "
+            f"{result['mean_pixel_difference']:.3f} / 255; r_hat per state differs by "
+            f"{result['mean_reward_difference_per_state']:.2g} "
+            f"on average, {result['max_reward_difference_per_state']:.2g} at most"
+        )
+        print(
+            "Spearman, our stack vs ale-py, of each game's summed r_hat "
+            f"{result['spearman_summed_ours_vs_native']:.3f} and mean r_hat per state "
+            f"{result['spearman_mean_per_state_ours_vs_native']:.3f}; with the true score (ours, ale-py): summed "
+            f"{result['spearman_summed_with_score'][0]:.3f}, {result['spearman_summed_with_score'][1]:.3f}, mean per state "
+            f"{result['spearman_mean_per_state_with_score'][0]:.3f}, {result['spearman_mean_per_state_with_score'][1]:.3f}"
+        )
+        print(f"single-env steps/s: ours {result['single_env_sps_ours']:.0f}, ale-py {result['single_env_sps_native']:.0f}")
+        print(json.dumps(result))
 
 
 if __name__ == "__main__":

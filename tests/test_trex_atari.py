@@ -371,10 +371,19 @@ class ConstantReward(torch.nn.Module):
         return torch.zeros(len(x))
 
 
-def test_each_game_is_logged_with_its_own_learned_return_and_a_schedule_prefix_anneals_partly(tmp_path):
+@pytest.mark.parametrize("vector_env", ["gymnasium", "ale"])
+def test_each_game_is_logged_with_its_own_learned_return_and_a_schedule_prefix_anneals_partly(tmp_path, vector_env):
     """r_hat = 0 gives sigmoid(0) = 1/2 a step, so every logged game's learned return is half its length. The 4 updates
     are the first quarter of a 16-update schedule (--anneal-timesteps)."""
-    args = ta.Args(env=ENV, total_timesteps=1024, anneal_timesteps=4096, num_envs=2, num_steps=128, save_every=10**9)
+    args = ta.Args(
+        env=ENV,
+        total_timesteps=1024,
+        anneal_timesteps=4096,
+        num_envs=2,
+        num_steps=128,
+        save_every=10**9,
+        vector_env=vector_env,
+    )
     writer = ta.SummaryWriter(str(tmp_path))
     ta.train_ppo(ConstantReward(), ta.MASKS["Breakout"], args, torch.device("cpu"), str(tmp_path), writer)
     writer.close()
@@ -386,6 +395,47 @@ def test_each_game_is_logged_with_its_own_learned_return_and_a_schedule_prefix_a
     assert [e.value for e in learned] == [0.5 * e.value for e in lengths]
     lr = [e.value for e in events.Scalars("charts/learning_rate")]
     np.testing.assert_allclose(lr, args.learning_rate * (1 - np.arange(4) / 16), rtol=1e-6)
+
+
+def test_ale_vector_env_ends_an_episode_at_a_lost_life_and_reports_each_game_with_its_true_score():
+    envs = ta.AleVectorGames(ENV, 2)
+    _, info = envs.reset(seed=0)
+    lives, score, rng = info["lives"].copy(), np.zeros(2), np.random.default_rng(0)
+    life_losses, games = 0, []
+    while len(games) < 2:
+        obs, reward, terminations, truncations, info = envs.step(rng.integers(0, envs.single_action_space.n, 2))
+        score += reward
+        over = info.get("final_info", {}).get("_game_return", np.zeros(2, bool))
+        for i in range(2):
+            if over[i]:
+                assert terminations[i] or truncations[i]
+                games.append(info["final_info"]["game_return"][i])
+                assert games[-1] == score[i]
+                score[i] = 0
+            elif terminations[i]:  # a lost life: the game goes on, its next state is the final one
+                assert info["lives"][i] == lives[i] - 1
+                np.testing.assert_array_equal(info["final_obs"][i], obs[i])
+                life_losses += 1
+        lives = info["lives"].copy()
+    assert life_losses >= 4 * len(games)  # Breakout: 5 lives a game
+
+
+def test_ale_vector_env_plays_the_same_game_as_our_stack_with_nearly_the_same_frames():
+    """Both without no-op and FIRE starts, so that the emulators stay in step; ale-py grays before the max-pool."""
+    ours = ta.FrameStackObservation(ta.WarpFrame(ta.MaxAndSkip(gym.make(ENV))), 4)
+    native = ta.AtariVectorEnv("breakout", 1, noop_max=0, use_fire_reset=False, reward_clipping=False, num_threads=1)
+    ours.reset(seed=0)
+    native.reset(seed=0)
+    rng, differing, score = np.random.default_rng(0), [], 0.0
+    for t in range(150):
+        action = int(rng.integers(4))
+        obs, reward, terminated, _, _ = ours.step(action)
+        obs_native, reward_native, terminated_native, _, _ = native.step(np.array([action]))
+        assert (reward, terminated) == (reward_native[0], terminated_native[0])
+        score += reward
+        if t >= 3:  # at a reset our stack repeats the first frame, ale-py pads with zeros
+            differing.append((np.asarray(obs) != obs_native[0]).mean())
+    assert score > 0 and 0 < np.mean(differing) < 0.01
 
 
 def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
