@@ -13,6 +13,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 import torch
@@ -32,6 +33,9 @@ class Args:
     """PPO iterations (2,048 steps each) per measurement"""
     reward_steps: int = 100
     """Adam steps of reward learning per measurement"""
+    cleanrl: Optional[str] = None
+    """path to CleanRL's ppo_continuous_action.py (ported to Gymnasium 1.x), to measure its SPS in the same run,
+    before and after ours; None: skip"""
 
 
 def learned_reward_sps(args):
@@ -57,6 +61,20 @@ def true_reward_sps(args):
             cwd=workdir, capture_output=True, text=True, check=True,
         )  # fmt: skip
     return float(re.findall(r"SPS\s+(\d+)", out.stdout)[-1])
+
+
+def cleanrl_sps(args):
+    """CleanRL's PPO as its own process, the same number of steps; the last SPS it prints."""
+    command = [sys.executable, os.path.abspath(args.cleanrl), "--env-id", args.env]
+    with tempfile.TemporaryDirectory() as workdir:
+        out = subprocess.run(
+            command + ["--total-timesteps", str(args.iterations * 2048)],
+            cwd=workdir,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    return float(re.findall(r"SPS:\s+(\d+)", out.stdout)[-1])
 
 
 def reward_learning_step_time(args, threads):
@@ -87,8 +105,12 @@ def main():
     args = tyro.cli(Args)
     tm.silence_settotalmass_warning()
     print(f"{args.env}, {args.iterations} PPO iterations of 2,048 steps, torch {torch.__version__}, {os.cpu_count()} cores")
+    if args.cleanrl:
+        print(f"PPO, CleanRL ppo_continuous_action.py:  {cleanrl_sps(args):7.0f} steps/s")
     print(f"PPO, true reward (gen_demos_ppo.py):    {true_reward_sps(args):7.0f} steps/s")
     print(f"PPO, learned reward (trex_mujoco.py):   {learned_reward_sps(args):7.0f} steps/s")
+    if args.cleanrl:
+        print(f"PPO, CleanRL ppo_continuous_action.py:  {cleanrl_sps(args):7.0f} steps/s")
     for threads in sorted({1, os.cpu_count() or 1}):
         seconds, gflops = reward_learning_step_time(args, threads)
         print(

@@ -288,3 +288,16 @@ def test_atari_demo_table_reads_each_shipped_file_beside_the_authors_scores(tmp_
         rows["BreakoutNoFrameskip-v4"]
         == "| BreakoutNoFrameskip-v4 | 0..29, 11.8 | 6..44, 20.1 (51) | 0..32, 14.5 | 32, 14.5 |"
     )
+
+
+def test_mujoco_speed_reads_cleanrls_last_sps_line_of_the_same_step_count(tmp_path, monkeypatch):
+    spec = importlib.util.spec_from_file_location("mujoco_sps", os.path.join(REPO, "benchmarks", "mujoco_ppo_sps.py"))
+    mujoco_sps = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mujoco_sps)
+    fake = tmp_path / "ppo_continuous_action.py"
+    fake.write_text(
+        "import sys\n"
+        "assert sys.argv[1:] == ['--env-id', 'Hopper-v5', '--total-timesteps', '6144'], sys.argv\n"
+        "print('SPS: 900')\nprint('global_step=2048, episodic_return=[3.]')\nprint('SPS: 1234')\n"
+    )
+    assert mujoco_sps.cleanrl_sps(mujoco_sps.Args(env="Hopper-v5", iterations=3, cleanrl=str(fake))) == 1234.0
