@@ -184,8 +184,8 @@ def main():
         print(
             f"ale-py AtariVectorEnv vs our env stack, {result['games']} games in step (scores "
             f"{min(result['scores']):.0f}..{max(result['scores']):.0f}, equal on both): pixels differing "
-            f"{100 * result['pixels_differing']:.2f} % (ale-py grays before the max-pool), mean |difference| "
-            f"{result['mean_pixel_difference']:.3f} / 255; r_hat per state differs by "
+            f"{100 * result['pixels_differing']:.4f} % (ale-py grays before the max-pool), mean |difference| "
+            f"{result['mean_pixel_difference']:.2g} / 255; r_hat per state differs by "
             f"{result['mean_reward_difference_per_state']:.2g} "
             f"on average, {result['max_reward_difference_per_state']:.2g} at most"
         )
