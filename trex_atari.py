@@ -114,7 +114,7 @@ class Args:
     """parallel envs (the authors used 9)"""
     vector_env: Literal["gymnasium", "ale"] = "gymnasium"
     """PPO's envs: our gymnasium stack (the authors' Baselines wrappers) or ale-py's C++ AtariVectorEnv, for many
-    cores or a GPU (the same frames; no-op and FIRE starts differ, see AleVectorGames)"""
+    cores or a GPU (nearly the same frames; no-op and FIRE starts differ, see AleVectorGames)"""
     num_steps: int = 128
     """steps per env per rollout"""
     learning_rate: float = 2.5e-4
