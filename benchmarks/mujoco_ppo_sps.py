@@ -6,6 +6,8 @@ the time per Adam step of stage-1 reward learning (5 stacked nets) on 1 thread a
 Measure with the cores otherwise idle: two compute-bound processes side by side each run at about half speed.
 """
 
+import contextlib
+import io
 import os
 import re
 import subprocess
@@ -39,17 +41,19 @@ class Args:
 
 
 def learned_reward_sps(args):
-    """trex_mujoco.train_ppo on a 5-net ensemble (its weights do not change the cost)."""
+    """trex_mujoco.train_ppo on a 5-net ensemble (its weights do not change the cost): steps/s over the whole call
+    (env and agent set-up included), and the last SPS line it prints (from the first step on, as CleanRL's)."""
     with tm.make_env(args.env)() as env:
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     ensemble = tm.RewardEnsemble(obs_dim, 5, seed=1)
     run_args = tm.Args(env=args.env, total_timesteps=args.iterations * 2048, save_every=10**9)
-    with tempfile.TemporaryDirectory() as run_dir:
+    printed = io.StringIO()
+    with tempfile.TemporaryDirectory() as run_dir, contextlib.redirect_stdout(printed):
         writer = SummaryWriter(run_dir)
         start = time.time()
         tm.train_ppo(ensemble, obs_dim, act_dim, run_args, run_dir, writer)
         writer.close()
-    return args.iterations * 2048 / (time.time() - start)
+    return args.iterations * 2048 / (time.time() - start), float(re.findall(r"SPS\s+(\d+)", printed.getvalue())[-1])
 
 
 def true_reward_sps(args):
@@ -108,7 +112,8 @@ def main():
     if args.cleanrl:
         print(f"PPO, CleanRL ppo_continuous_action.py:  {cleanrl_sps(args):7.0f} steps/s")
     print(f"PPO, true reward (gen_demos_ppo.py):    {true_reward_sps(args):7.0f} steps/s")
-    print(f"PPO, learned reward (trex_mujoco.py):   {learned_reward_sps(args):7.0f} steps/s")
+    whole, sps_line = learned_reward_sps(args)
+    print(f"PPO, learned reward (trex_mujoco.py):   {whole:7.0f} steps/s over the whole call, its SPS line {sps_line:.0f}")
     if args.cleanrl:
         print(f"PPO, CleanRL ppo_continuous_action.py:  {cleanrl_sps(args):7.0f} steps/s")
     for threads in sorted({1, os.cpu_count() or 1}):
