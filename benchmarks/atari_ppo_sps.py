@@ -92,8 +92,8 @@ def lockstep_games(env_id, epsilons, max_steps):
         rng = np.random.default_rng(g)
         scores, stacks_ours, stacks_native = np.zeros(2), [], []
         for t in range(max_steps):
-            ram = ours.unwrapped.ale.getRAM()
             if env_id.startswith("Breakout") and rng.random() >= epsilon:
+                ram = ours.unwrapped.ale.getRAM()
                 ball_x, ball_y, paddle_x = int(ram[99]), int(ram[101]), int(ram[72])
                 action = 1 if ball_y == 0 or t % 20 == 0 else 2 if ball_x > paddle_x + 8 else 3 if ball_x < paddle_x + 4 else 0
             else:
@@ -117,18 +117,21 @@ def lockstep_games(env_id, epsilons, max_steps):
 
 
 def compare_native(env_id, reward_model, max_steps=3000):
-    """Our env stack against ale-py's AtariVectorEnv (trex_atari.py --vector-env ale) on the same games: equal
-    frames and scores, and the reward net's ranking of the games on both."""
+    """Our env stack against ale-py's AtariVectorEnv (trex_atari.py --vector-env ale) on the same games: how far
+    their frames and r_hat differ, and the reward net's ranking of the games on both."""
     games, sps_ours, sps_native = lockstep_games(env_id, np.linspace(0.0, 0.9, 12), max_steps)
     device = torch.device("cpu")
     net = ta.load_reward_model(reward_model, env_id, device).eval()
     mask = ta.MASKS.get(ta.game_of(env_id), (0, 0))
+
+    def r_hat(stacks):
+        with torch.no_grad():
+            return torch.cat([net(ta.preprocess(stacks[i : i + 512], mask, device)) for i in range(0, len(stacks), 512)])
+
     scores, sums, means, pixel_diffs, reward_diffs = [], [], [], [], []
     for score, ours, native in games:
         assert score[0] == score[1], f"the stacks played different games: scores {score}"
-        with torch.no_grad():
-            r_ours = torch.cat([net(ta.preprocess(ours[i : i + 512], mask, device)) for i in range(0, len(ours), 512)])
-            r_native = torch.cat([net(ta.preprocess(native[i : i + 512], mask, device)) for i in range(0, len(ours), 512)])
+        r_ours, r_native = r_hat(ours), r_hat(native)
         # from each game's 4th stack on: at a reset our stack repeats the first frame, ale-py pads with zeros
         pixel_diffs.append(np.abs(ours[3:].astype(int) - native[3:].astype(int)).ravel())
         reward_diffs.append((r_ours[3:] - r_native[3:]).abs().numpy())
