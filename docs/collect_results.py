@@ -4,6 +4,7 @@
     python docs/collect_results.py runs/BreakoutNoFrameskip-v4__trex__gt__1 \
         --true-reward-run runs/gen_demos__BreakoutNoFrameskip-v4__1
     python docs/collect_results.py --table5 runs docs/results   # paper Table 5 from every run folder in them
+    python docs/collect_results.py --ablation                     # the MuJoCo ablation (docs/results/mujoco_ablation.json)
     python docs/collect_results.py --noise runs noise_study.png   # the noise study (paper §5.3): distance vs correctness
     python docs/collect_results.py --atari runs                   # paper Table 1: T-REX's best seed per game
     python docs/collect_results.py --atari-demos                  # each shipped Atari demo file beside the authors'
@@ -221,6 +222,72 @@ def table5(folders):
     print(f"\nT-REX beats the best demo in {len(beats)} of the {len(ran)} cells it ran in (paper: 6 of 8)")
 
 
+def ablation(spec_path, folders):
+    """The MuJoCo ablation tables (docs/results/README.md) from results.json files alone. The spec file names the rows:
+    {env: [[demos label, RL-reward label, [run name, ...]], ...]}. A row's runs must share every option but the per-run
+    ones; a run on a reward that an earlier run of its row learned or used is shown but left out of the row's mean."""
+    try:
+        spec = json.load(open(spec_path))
+    except (OSError, ValueError) as e:
+        sys.exit(
+            f"error: cannot read the ablation spec {spec_path} ({e}): pass a JSON file like docs/results/mujoco_ablation.json"
+        )
+    found = {os.path.basename(d): d for d in run_folders(folders)}
+    for env, rows in spec.items():
+        paper_demo, paper_trex = PAPER.get((env, 1), (float("nan"),) * 5)[:2]
+        print(f"**{env} stage 1 (paper {paper_trex:.2f} against {paper_demo:.2f}, {paper_trex / paper_demo:.1f}×)**\n")
+        print(
+            "| demos, snippets | RL reward, control penalty | seed | distance | best demo | ratio to best demo | true return "
+            "| val acc | Spearman held out | mean r̂ per state: random / worst / best demo | run |"
+        )
+        print("|---" * 11 + "|")
+        means = []
+        for demos_label, rl_label, names in rows:
+            ratios, rewards, first = [], set(), None
+            for name in names:
+                if name not in found:
+                    print(f"| {demos_label} | {rl_label} | — | not finished | | | | | | | `{name}` |")
+                    continue
+                r = json.load(open(os.path.join(found[name], "results.json")))
+                config = {k: v for k, v in r["args"].items() if k not in PER_RUN_ARGS}
+                config["demos"] = r["demos"]  # the same trajectories, whatever the file's path
+                config["ctrl_cost"] = r.get("ctrl_cost", config.get("ctrl_cost"))  # the weight used (early runs: None)
+                if first is None:
+                    first = (name, config)
+                differ = sorted(k for k in config.keys() & first[1].keys() if config[k] != first[1][k])  # runs that
+                if differ:  # predate an option do not record it
+                    sys.exit(
+                        f"error: {name} and {first[0]} (one row of {spec_path}) differ in "
+                        f"{', '.join('--' + k.replace('_', '-') for k in differ)}: give each configuration its own row"
+                    )
+                reward = r["args"].get("reward_model")
+                reward = os.path.basename(os.path.dirname(reward)) if reward else name
+                p, d, rw = r["policy"], r["demos"], r["reward"]
+                ratio = p["mean_distance"] / d["best_distance"]
+                seed = str(r["seed"])
+                if reward in rewards:
+                    seed += f" (PPO seed {r['seed']} on the reward of `{reward}`)"
+                else:
+                    ratios.append(ratio)
+                rewards |= {reward, name}
+                offset = (
+                    " / ".join(f"{rw[f'mean_reward_per_state_{k}']:+.2f}" for k in ("random", "worst_demo", "best_demo"))
+                    if "mean_reward_per_state_random" in rw
+                    else "—"
+                )
+                print(
+                    f"| {demos_label} | {rl_label} | {seed} | {p['mean_distance']:.2f} ± {p['std_distance']:.2f} "
+                    f"| {d['best_distance']:.2f} | **{ratio:.2f}×** | {p['mean_return']:.0f} | {rw['val_accuracy']:.3f} "
+                    f"| {rw['spearman_heldout']:.3f} | {offset} | `{name}` |"
+                )
+            if ratios:
+                means.append(
+                    f"- {demos_label}; {rl_label}: mean ratio **{np.mean(ratios):.2f}×** over {len(ratios)} reward "
+                    f"seed{'s' * (len(ratios) > 1)} ({', '.join(f'{x:.2f}' for x in ratios)})"
+                )
+        print("\n" + "\n".join(means) + "\n")
+
+
 def noise_study(folders, out):
     """Paper §5.3, Fig. 5 (left): T-REX distance against total order correctness, one point per noise level (--noise-swaps;
     the true ranking is level 0) with the mean over its runs and a 95 % interval, beside every run."""
@@ -309,6 +376,10 @@ def atari_demo_table():
 def main(argv):
     if argv[:1] == ["--table5"]:
         table5(argv[1:] or ["runs"])
+        return
+    if argv[:1] == ["--ablation"]:  # default: the spec and the run folders in docs/results
+        results = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+        ablation(argv[1] if len(argv) > 1 else os.path.join(results, "mujoco_ablation.json"), argv[2:] or [results])
         return
     if argv[:1] == ["--atari-demos"]:
         atari_demo_table()

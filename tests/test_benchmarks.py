@@ -202,6 +202,33 @@ def test_table5_pools_every_rollout_of_a_cell_and_refuses_mixed_configurations(t
     assert result.returncode == 1 and "differ in --ctrl-cost" in result.stderr
 
 
+def test_ablation_rows_follow_the_spec_leave_reused_rewards_out_of_the_mean_and_refuse_mixed_configurations(tmp_path):
+    def trex(name, distance, seed, **args):
+        policy = {"mean_distance": distance, "std_distance": 0.5, "mean_return": 100.0}
+        reward = {"val_accuracy": 0.95, "spearman_heldout": 0.9}
+        _results(tmp_path, name, policy=policy, reward=reward, seed=seed, args={"seed": seed, "ctrl_cost": 0.1, **args})
+
+    trex("a1", 4.0, 1)
+    trex("a2", 8.0, 2)
+    trex("a2_ppo3", 2.0, 3, reward_model="runs/a2/reward_model.pt")  # PPO seed 3 on a2's reward
+    trex("b1", 1.0, 1, ctrl_cost=0.5)
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps({"Hopper-v5": [["A", "x", ["a1", "a2", "a2_ppo3"]], ["B", "y", ["b1", "b2"]]]}))
+    result = run_script("docs/collect_results.py", "--ablation", str(spec), str(tmp_path), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "| A | x | 3 (PPO seed 3 on the reward of `a2`) | 2.00 ± 0.50 | 2.00 | **1.00×** |" in result.stdout
+    assert "- A; x: mean ratio **3.00×** over 2 reward seeds (2.00, 4.00)" in result.stdout  # best demo 2.0
+    assert "| B | y | — | not finished |" in result.stdout
+    assert "- B; y: mean ratio **0.50×** over 1 reward seed (0.50)" in result.stdout
+    assert "**Hopper-v5 stage 1 (paper 15.13 against 3.70, 4.1×)**" in result.stdout
+    spec.write_text(json.dumps({"Hopper-v5": [["A", "x", ["a1", "b1"]]]}))
+    result = run_script("docs/collect_results.py", "--ablation", str(spec), str(tmp_path), cwd=tmp_path)
+    assert result.returncode == 1 and "b1 and a1 (one row of" in result.stderr and "differ in --ctrl-cost" in result.stderr
+    spec.write_text("{not json")
+    result = run_script("docs/collect_results.py", "--ablation", str(spec), str(tmp_path), cwd=tmp_path)
+    assert result.returncode == 1 and "cannot read the ablation spec" in result.stderr
+
+
 # ---- benchmarks/reward_features.py ----
 def test_reward_features_finds_the_one_feature_a_reward_reads(tmp_path):
     import torch
