@@ -167,6 +167,15 @@ def run_folders(folders):
 PER_RUN_ARGS = {"seed", "run_name", "reward_model", "resume", "ranking", "reward_only", "capture_video"}
 
 
+def run_config(r):
+    """A T-REX run's options but the per-run ones, with its demos' trajectories in place of the file's path and the
+    control-penalty weight it used (early runs recorded None for "the env's weight")."""
+    config = {k: v for k, v in r["args"].items() if k not in PER_RUN_ARGS}
+    config["demos"] = r["demos"]
+    config["ctrl_cost"] = r.get("ctrl_cost", config.get("ctrl_cost"))
+    return config
+
+
 def table5(folders):
     """Paper Table 5 from results.json files alone: per cell, the mean (std) forward distance over every evaluation
     rollout of every run (paper: 5 PPO runs x 5 rollouts), with the number of trials, beside the paper's numbers."""
@@ -190,8 +199,7 @@ def table5(folders):
                 f"(best demo distance {r['demos']['best_distance']:.2f}, not {first_demo:.2f}): pass runs on one demo file"
             )
         if r["algo"] == "trex":  # one T-REX configuration per cell: only the per-run options may differ
-            config = {k: v for k, v in r["args"].items() if k not in PER_RUN_ARGS}
-            config["demos"] = r["demos"]  # the same trajectories, whatever the file's path
+            config = run_config(r)
             first = configs.setdefault((r["env"], r["stage"]), (name, config))
             differ = sorted(k for k in config.keys() | first[1].keys() if config.get(k) != first[1].get(k))
             if differ:
@@ -249,13 +257,12 @@ def ablation(spec_path, folders):
                     print(f"| {demos_label} | {rl_label} | — | not finished | | | | | | | `{name}` |")
                     continue
                 r = json.load(open(os.path.join(found[name], "results.json")))
-                config = {k: v for k, v in r["args"].items() if k not in PER_RUN_ARGS}
-                config["demos"] = r["demos"]  # the same trajectories, whatever the file's path
-                config["ctrl_cost"] = r.get("ctrl_cost", config.get("ctrl_cost"))  # the weight used (early runs: None)
+                config = run_config(r)
                 if first is None:
                     first = (name, config)
-                differ = sorted(k for k in config.keys() & first[1].keys() if config[k] != first[1][k])  # runs that
-                if differ:  # predate an option do not record it
+                # an option missing from one run's args is one the run predates: not compared
+                differ = sorted(k for k in config.keys() & first[1].keys() if config[k] != first[1][k])
+                if differ:
                     sys.exit(
                         f"error: {name} and {first[0]} (one row of {spec_path}) differ in "
                         f"{', '.join('--' + k.replace('_', '-') for k in differ)}: give each configuration its own row"
