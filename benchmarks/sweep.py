@@ -55,7 +55,7 @@ class Args:
     """paper stages of the grid (Ant-v5 has 1 and 2)"""
     reward_seeds: list[int] = field(default_factory=lambda: [1, 2])
     """table5: reward ensembles per stage-1 cell, to show the reward-seed variance (later stages: the first only);
-    noise: runs per noise level, each with its own ensemble; atari: the first only, one reward net per game"""
+    atari: the first only, one reward net per game"""
     ppo_seeds: list[int] = field(default_factory=lambda: [1, 2, 3, 4, 5])
     """table5: PPO seeds on each reward ensemble (paper: 5 PPO runs per cell; the time-ordered row: the first only)"""
     baseline_seeds: list[int] = field(default_factory=lambda: [1])
@@ -66,6 +66,8 @@ class Args:
     """atari: the games, each needing demos/<game>.npz (paper Table 1's eight)"""
     atari_seeds: list[int] = field(default_factory=lambda: [1, 2, 3])
     """atari: PPO seeds on each game's reward net (paper Table 1: the best of 3 seeds, 30 games each)"""
+    noise_seeds: list[int] = field(default_factory=lambda: [1, 2, 3])
+    """noise: runs per noise level, each learning its own ensemble (the paper: 9 per level)"""
     noise_swaps: list[int] = field(default_factory=lambda: [0, 2, 4, 8, 15, 30])
     """noise: random adjacent swaps of the true order per level, 0 = the true order (on stage 1's 9 demos, total
     order correctness from 1.0 down to about 0.65; each run records its own in results.json)"""
@@ -106,7 +108,7 @@ def expand(args):
         env = args.noise_env
         for swaps in args.noise_swaps:
             ranking = ["--ranking", "noisy", "--noise-swaps", str(swaps)] if swaps else ["--ranking", "gt"]
-            for seed in args.reward_seeds:
+            for seed in args.noise_seeds:
                 argv = ["trex_mujoco.py", "--env", env, "--stage", "1", *ranking, "--seed", str(seed)]
                 runs.append(Run(f"{env}__trex__s1__noisy{swaps}__{seed}", argv))
     elif args.grid == "atari":

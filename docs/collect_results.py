@@ -299,9 +299,19 @@ def noise_study(folders, out):
     """Paper §5.3, Fig. 5 (left): T-REX distance against total order correctness, one point per noise level (--noise-swaps;
     the true ranking is level 0) with the mean over its runs and a 95 % interval, beside every run."""
     levels = {}  # (env, stage, swaps) -> [(correctness, mean distance)]
+    configs = {}  # (env, stage) -> (first run's name, its options but the per-run ones and the noise level)
     for run_dir in run_folders(folders):
         r = json.load(open(os.path.join(run_dir, "results.json")))
         if r.get("algo") == "trex" and r.get("policy") and r.get("ranking") in ("gt", "noisy"):
+            name, config = os.path.basename(run_dir), run_config(r)
+            config.pop("noise_swaps", None)
+            first = configs.setdefault((r["env"], r["stage"]), (name, config))
+            differ = sorted(k for k in config.keys() | first[1].keys() if config.get(k) != first[1].get(k))
+            if differ:
+                sys.exit(
+                    f"error: {name} and {first[0]} ({r['env']} stage {r['stage']}) differ in "
+                    f"{', '.join('--' + k.replace('_', '-') for k in differ)}: pass runs that differ only in seed and noise"
+                )
             swaps = r["noise_swaps"] if r["ranking"] == "noisy" else 0
             levels.setdefault((r["env"], r["stage"], swaps), []).append(
                 (r["total_order_correctness"], r["policy"]["mean_distance"])

@@ -45,7 +45,7 @@ def test_table5_grid_has_every_cell_and_ppo_seeds_reuse_a_reward_of_the_same_cel
 
 
 def test_noise_grid_levels_and_extra_args():
-    runs = sweep.expand(sweep.Args(grid="noise", reward_seeds=[1, 2, 3], extra_args="--total-timesteps 1000"))
+    runs = sweep.expand(sweep.Args(grid="noise", extra_args="--total-timesteps 1000"))
     assert len(runs) == 6 * 3 and all(r.needs is None and _arg(r, "--env") == "Hopper-v5" for r in runs)
     level0 = [r for r in runs if "noisy0" in r.name]
     assert all(_arg(r, "--ranking") == "gt" and "--noise-swaps" not in r.argv for r in level0)
@@ -248,7 +248,7 @@ def test_reward_features_finds_the_one_feature_a_reward_reads(tmp_path):
     assert abs(features["corr_r_hat_x_vel"]) > 0.5
 
 
-def test_noise_study_groups_runs_by_level(tmp_path):
+def test_noise_study_groups_runs_by_level_and_refuses_mixed_configurations(tmp_path):
     _results(tmp_path, "g1", policy={"mean_distance": 4.0}, noise_swaps=0, total_order_correctness=1.0)
     _results(tmp_path, "g2", policy={"mean_distance": 6.0}, noise_swaps=0, total_order_correctness=1.0)
     for i, (c, d) in enumerate([(0.9, 2.0), (0.8, 1.0)]):
@@ -260,6 +260,13 @@ def test_noise_study_groups_runs_by_level(tmp_path):
     assert "| Hopper-v5 | 1 | 0 | 2 | 1.000 | 5.00 ± 1.96 |" in result.stdout  # 1.96 * std(4, 6) / sqrt(2)
     assert "| Hopper-v5 | 1 | 4 | 2 | 0.850 | 1.50 ± 0.98 |" in result.stdout
     assert out.exists()
+    # a run with other options than the rest is refused, not mixed into a level
+    args = {"seed": 3, "run_name": "n3", "ctrl_cost": 0.1, "snippet_len": 50, "noise_swaps": 4}
+    _results(
+        tmp_path, "n3", ranking="noisy", noise_swaps=4, total_order_correctness=0.9, policy={"mean_distance": 1.0}, args=args
+    )
+    result = run_script("docs/collect_results.py", "--noise", str(tmp_path), str(out), cwd=tmp_path)
+    assert result.returncode == 1 and "differ in --snippet-len" in result.stderr, result.stderr
 
 
 def test_atari_table_reports_each_seed_and_the_best_per_game_and_budget(tmp_path):
