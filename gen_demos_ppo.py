@@ -106,6 +106,9 @@ class Args:
     update, at the demo spacing)"""
     extrapolation_episodes: int = 3
     """Atari: episodes per extrapolation checkpoint"""
+    save_every: int = 10
+    """Atari: PPO updates between two saves of checkpoint.pt for --resume, besides one at each demo update (Enduro's
+    first is update 3,100); MuJoCo saves it at every checkpoint"""
     rollout_from: Optional[str] = None
     """Atari: no training; play --rollout-episodes games of this saved checkpoint (runs/<run>/checkpoints/
     update_XXXXX.pt) into a demo file, e.g. GAIL's demos (paper §5.2: 10 games of the best demo's checkpoint)"""
@@ -813,7 +816,7 @@ def train(args, run_name, writer, resume_path):
         if atari and iteration % 10 == 0:
             print(f"update {iteration:5d}/{num_iterations} step {global_step:10,d} SPS {sps:5d}", flush=True)
 
-        # demos: save the policy, roll it out into demos, save the state for --resume
+        # demos: save the policy and roll it out into demos (MuJoCo: then save the state for --resume)
         if iteration in demo_iterations:
             torch.save(
                 {
@@ -837,7 +840,6 @@ def train(args, run_name, writer, resume_path):
                         f"{len(episode['actions'])} steps",
                         flush=True,
                     )
-                save_resume_state(resume_path, agent, optimizer, iteration, global_step, episodes=episodes)
             else:
                 demo = rollout_checkpoint(agent, obs_rms, args.env, args.seed * 100_000 + iteration, args.min_demo_steps)
                 trajectories.append(demo)
@@ -861,6 +863,8 @@ def train(args, run_name, writer, resume_path):
                     f"episodes {len(demo['episode_lengths'])}",
                     flush=True,
                 )
+        if atari and (iteration in demo_iterations or iteration % args.save_every == 0):  # Atari: the state for --resume
+            save_resume_state(resume_path, agent, optimizer, iteration, global_step, episodes=episodes)
 
     # demos: the demo file
     if atari:
@@ -1066,6 +1070,8 @@ def main():
     atari = is_atari(args.env)
     if atari and (not args.demo_updates or min(args.demo_updates + args.extrapolation_updates) < 1):
         sys.exit("error: --demo-updates needs one or more PPO updates; updates count from 1")
+    if atari and args.save_every < 1:
+        sys.exit("error: --save-every must be at least 1")
     if not atari and min(args.checkpoint_every, args.num_checkpoints) < 1:
         sys.exit("error: --checkpoint-every and --num-checkpoints must be at least 1")
     run_name = args.run_name or f"gen_demos__{args.env}__{args.seed}"

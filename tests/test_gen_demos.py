@@ -193,6 +193,29 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path):
     assert missing.returncode != 0 and "no checkpoint runs/nope/checkpoint.pt" in missing.stderr
 
 
+def test_atari_resume_state_is_saved_between_demo_updates(tmp_path, monkeypatch):
+    import gen_demos_ppo
+
+    args = ["--env", "BreakoutNoFrameskip-v4", "--demo-updates", "5", "--extrapolation-updates", "6"]
+    args += ["--extrapolation-episodes", "1", "--num-envs", "2", "--num-steps", "32", "--save-every", "2", "--run-name", "g"]
+
+    def killed(*_args, **_kwargs):
+        raise KeyboardInterrupt  # the run dies at its first demo update
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(gen_demos_ppo, "rollout_atari_episode", killed)
+    monkeypatch.setattr(sys, "argv", ["gen_demos_ppo.py", *args])
+    with pytest.raises(KeyboardInterrupt):
+        gen_demos_ppo.main()
+    state = torch.load(tmp_path / "runs" / "g" / "checkpoint.pt", weights_only=False)
+    assert state["update"] == 4 and state["episodes"] == []
+    resumed = run_script("gen_demos_ppo.py", *args, "--out", str(tmp_path / "d.npz"), "--resume", cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resumed at update 5 with 0 episodes" in resumed.stdout
+    with np.load(tmp_path / "d.npz") as f:
+        assert f["episode_checkpoint"].tolist() == [5, 6]
+
+
 # ---- Atari Grand Challenge human demos (paper App. F) ----
 def _agc_dataset(root, game, scores, frames=10):
     """A tiny dataset in the Atari Grand Challenge layout: trajectories/<game>/<id>.txt and screens/<game>/<id>/<n>.png.
