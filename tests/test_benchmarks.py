@@ -50,7 +50,7 @@ def test_noise_grid_levels_and_extra_args():
     level0 = [r for r in runs if "noisy0" in r.name]
     assert all(_arg(r, "--ranking") == "gt" and "--noise-swaps" not in r.argv for r in level0)
     swaps = sorted({int(_arg(r, "--noise-swaps")) for r in runs if _arg(r, "--ranking") == "noisy"})
-    assert swaps == [2, 4, 8, 15, 30]
+    assert swaps == [1, 4, 10, 20, 50]
     assert all(r.argv[-2:] == ["--total-timesteps", "1000"] for r in runs)
 
 
