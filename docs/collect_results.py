@@ -176,6 +176,17 @@ def run_config(r):
     return config
 
 
+def require_one_config(configs, key, name, config, group, advice, missing_differs=True):
+    """A group's runs (configs[key] holds its first) must share their options, else one line and exit 1. With
+    missing_differs False, an option that one of the two runs lacks (a run predating it) is not compared."""
+    first_name, first = configs.setdefault(key, (name, config))
+    keys = config.keys() | first.keys() if missing_differs else config.keys() & first.keys()
+    differ = sorted(k for k in keys if config.get(k) != first.get(k))
+    if differ:
+        flags = ", ".join("--" + k.replace("_", "-") for k in differ)
+        sys.exit(f"error: {name} and {first_name} ({group}) differ in {flags}: {advice}")
+
+
 def table5(folders):
     """Paper Table 5 from results.json files alone: per cell, the mean (std) forward distance over every evaluation
     rollout of every run (paper: 5 PPO runs x 5 rollouts), with the number of trials, beside the paper's numbers."""
@@ -199,14 +210,9 @@ def table5(folders):
                 f"(best demo distance {r['demos']['best_distance']:.2f}, not {first_demo:.2f}): pass runs on one demo file"
             )
         if r["algo"] == "trex":  # one T-REX configuration per cell: only the per-run options may differ
-            config = run_config(r)
-            first = configs.setdefault((r["env"], r["stage"]), (name, config))
-            differ = sorted(k for k in config.keys() | first[1].keys() if config.get(k) != first[1].get(k))
-            if differ:
-                sys.exit(
-                    f"error: {name} and {first[0]} (T-REX, {r['env']} stage {r['stage']}) differ in "
-                    f"{', '.join('--' + k.replace('_', '-') for k in differ)}: pass folders of one configuration"
-                )
+            cell = (r["env"], r["stage"])
+            group = f"T-REX, {r['env']} stage {r['stage']}"
+            require_one_config(configs, cell, name, run_config(r), group, "pass folders of one configuration")
     cells = sorted(best_demo, key=lambda cell: (list(PAPER).index(cell) if cell in PAPER else len(PAPER), cell))
     print("| method | " + " | ".join(f"{env} stage {stage}" for env, stage in cells) + " |")
     print("|---" * (len(cells) + 1) + "|")
@@ -251,22 +257,14 @@ def ablation(spec_path, folders):
         print("|---" * 11 + "|")
         means = []
         for demos_label, rl_label, names in rows:
-            ratios, rewards, first = [], set(), None
+            ratios, rewards, configs = [], set(), {}
             for name in names:
                 if name not in found:
                     print(f"| {demos_label} | {rl_label} | — | not finished | | | | | | | `{name}` |")
                     continue
                 r = json.load(open(os.path.join(found[name], "results.json")))
-                config = run_config(r)
-                if first is None:
-                    first = (name, config)
-                # an option missing from one run's args is one the run predates: not compared
-                differ = sorted(k for k in config.keys() & first[1].keys() if config[k] != first[1][k])
-                if differ:
-                    sys.exit(
-                        f"error: {name} and {first[0]} (one row of {spec_path}) differ in "
-                        f"{', '.join('--' + k.replace('_', '-') for k in differ)}: give each configuration its own row"
-                    )
+                group, advice = f"one row of {spec_path}", "give each configuration its own row"
+                require_one_config(configs, "row", name, run_config(r), group, advice, missing_differs=False)
                 reward = r["args"].get("reward_model")
                 reward = os.path.basename(os.path.dirname(reward)) if reward else name
                 p, d, rw = r["policy"], r["demos"], r["reward"]
@@ -303,15 +301,10 @@ def noise_study(folders, out):
     for run_dir in run_folders(folders):
         r = json.load(open(os.path.join(run_dir, "results.json")))
         if r.get("algo") == "trex" and r.get("policy") and r.get("ranking") in ("gt", "noisy"):
-            name, config = os.path.basename(run_dir), run_config(r)
+            config = run_config(r)
             config.pop("noise_swaps", None)
-            first = configs.setdefault((r["env"], r["stage"]), (name, config))
-            differ = sorted(k for k in config.keys() | first[1].keys() if config.get(k) != first[1].get(k))
-            if differ:
-                sys.exit(
-                    f"error: {name} and {first[0]} ({r['env']} stage {r['stage']}) differ in "
-                    f"{', '.join('--' + k.replace('_', '-') for k in differ)}: pass runs that differ only in seed and noise"
-                )
+            group, advice = f"{r['env']} stage {r['stage']}", "pass runs that differ only in seed and noise"
+            require_one_config(configs, (r["env"], r["stage"]), os.path.basename(run_dir), config, group, advice)
             swaps = r["noise_swaps"] if r["ranking"] == "noisy" else 0
             levels.setdefault((r["env"], r["stage"], swaps), []).append(
                 (r["total_order_correctness"], r["policy"]["mean_distance"])
