@@ -192,9 +192,12 @@ def table5(folders):
     rollout of every run (paper: 5 PPO runs x 5 rollouts), with the number of trials, beside the paper's numbers."""
     trials = {}  # (method, env, stage) -> distances
     best_demo, configs = {}, {}
+    ensembles, trex_runs = {}, {}  # (env, stage, ranking, reward run) -> its PPO runs; run name -> results
     for run_dir in run_folders(folders):
         name = os.path.basename(run_dir)
         r = json.load(open(os.path.join(run_dir, "results.json")))
+        if r.get("algo") == "trex":
+            trex_runs[name] = r
         if r.get("policy") is None or r.get("stage") is None or "NoFrameskip" in r["env"]:
             continue  # reward-only runs, --num-demos runs, Atari
         method = {"bco": "BCO", "gail": "GAIL"}.get(
@@ -213,6 +216,9 @@ def table5(folders):
             cell = (r["env"], r["stage"])
             group = f"T-REX, {r['env']} stage {r['stage']}"
             require_one_config(configs, cell, name, run_config(r), group, "pass folders of one configuration")
+            model = r["args"].get("reward_model")  # a full run learned its own reward
+            reward = os.path.basename(os.path.dirname(model)) if model else name
+            ensembles.setdefault((r["env"], r["stage"], r["ranking"], reward), []).append(r)
     cells = sorted(best_demo, key=lambda cell: (list(PAPER).index(cell) if cell in PAPER else len(PAPER), cell))
     print("| method | " + " | ".join(f"{env} stage {stage}" for env, stage in cells) + " |")
     print("|---" * (len(cells) + 1) + "|")
@@ -234,6 +240,28 @@ def table5(folders):
     ran = [c for c in cells if ("T-REX", *c) in trials]
     beats = [c for c in ran if np.mean(trials[("T-REX", *c)]) > best_demo[c]]
     print(f"\nT-REX beats the best demo in {len(beats)} of the {len(ran)} cells it ran in (paper: 6 of 8)")
+
+    def cpu(r):
+        return f"{r['cpu_time_s'] / 60:.0f} min" if r and r.get("cpu_time_s") else "—"
+
+    print(
+        "\n| cell | reward run | val accuracy | Spearman, all / held out "
+        "| PPO runs on it: distance (ratio to the best demo) | CPU time: reward, each PPO run |"
+    )
+    print("|---" * 6 + "|")
+    for (env, stage, ranking, reward), runs in sorted(
+        ensembles.items(), key=lambda item: (cells.index(item[0][:2]), item[0][2] != "gt", item[0][3])
+    ):
+        runs.sort(key=lambda r: r["seed"])
+        rw = trex_runs.get(reward, runs[0])["reward"]  # the reward run's own evaluation where it was given
+        distances = [np.mean(r["policy"]["distances"]) for r in runs]
+        distances = ", ".join(f"{d:.2f} ({d / best_demo[(env, stage)]:.1f}×)" for d in distances)
+        full_run = runs[0]["args"].get("reward_model") is None
+        cost = "— (full run)" if full_run else f"{cpu(trex_runs.get(reward))}; " + ", ".join(cpu(r) for r in runs)
+        print(
+            f"| {env} stage {stage}, {ranking} | {reward} | {rw['val_accuracy']:.3f} "
+            f"| {rw['spearman_all']:.2f} / {rw['spearman_heldout']:.2f} | {distances} | {cost} |"
+        )
 
 
 def ablation(spec_path, folders):

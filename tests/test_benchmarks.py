@@ -174,6 +174,8 @@ def _results(folder, name, **fields):
     os.makedirs(folder / name)
     base = {"env": "Hopper-v5", "stage": 1, "algo": "trex", "ranking": "gt", "demos": {"best_distance": 2.0}}
     base["args"] = {"seed": 1, "run_name": name, "ctrl_cost": 0.1}
+    base["reward"] = {"val_accuracy": 0.9, "spearman_all": 0.5, "spearman_heldout": 0.5}
+    base["seed"] = fields.get("args", base["args"]).get("seed", 1)
     (folder / name / "results.json").write_text(json.dumps({**base, **fields}))
 
 
@@ -246,6 +248,23 @@ def test_reward_features_finds_the_one_feature_a_reward_reads(tmp_path):
     features = json.loads(result.stdout)
     assert features["share_x_vel"] == 1.0 and features["share_positions"] == 0.0
     assert abs(features["corr_r_hat_x_vel"]) > 0.5
+
+
+def test_table5_lists_each_reward_ensemble_with_the_ppo_runs_on_it(tmp_path):
+    rw = {"val_accuracy": 0.95, "spearman_all": 0.9, "spearman_heldout": 0.8}
+    _results(tmp_path, "r1", policy=None, reward=rw, cpu_time_s=1200.0)  # --reward-only
+    for seed, d in ((2, 4.0), (1, 1.0)):  # PPO runs on it: their own evaluation of the reward is not shown
+        args = {"seed": seed, "run_name": f"p{seed}", "ctrl_cost": 0.1, "reward_model": "runs/r1/reward_model.pt"}
+        policy = {"distances": [d], "mean_distance": d}
+        _results(tmp_path, f"p{seed}", policy=policy, reward={**rw, "val_accuracy": 0.5}, cpu_time_s=600.0, args=args)
+    _results(tmp_path, "full", policy={"distances": [3.0], "mean_distance": 3.0}, reward=rw)
+    result = run_script("docs/collect_results.py", "--table5", str(tmp_path), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "| Hopper-v5 stage 1, gt | full | 0.950 | 0.90 / 0.80 | 3.00 (1.5×) | — (full run) |" in result.stdout
+    assert (
+        "| Hopper-v5 stage 1, gt | r1 | 0.950 | 0.90 / 0.80 | 1.00 (0.5×), 4.00 (2.0×) | 20 min; 10 min, 10 min |"
+        in result.stdout
+    )
 
 
 def test_noise_study_groups_runs_by_level_and_refuses_mixed_configurations(tmp_path):
