@@ -323,8 +323,10 @@ def ablation(spec_path, folders):
 
 def noise_study(folders, out):
     """Paper §5.3, Fig. 5 (left): T-REX distance against total order correctness, one point per noise level (--noise-swaps;
-    the true ranking is level 0) with the mean over its runs and a 95 % interval, beside every run."""
+    the true ranking is level 0) with the mean over its runs and a 95 % interval, beside every run; then a row per run
+    with its reward's held-out Spearman and r_hat per state on a random policy's states."""
     levels = {}  # (env, stage, swaps) -> [(correctness, mean distance)]
+    each = []  # (env, stage, swaps, seed, run name, results)
     configs = {}  # (env, stage) -> (first run's name, its options but the per-run ones and the noise level)
     for run_dir in run_folders(folders):
         r = json.load(open(os.path.join(run_dir, "results.json")))
@@ -337,6 +339,7 @@ def noise_study(folders, out):
             levels.setdefault((r["env"], r["stage"], swaps), []).append(
                 (r["total_order_correctness"], r["policy"]["mean_distance"])
             )
+            each.append((r["env"], r["stage"], swaps, r["seed"], os.path.basename(run_dir), r))
     if not levels:
         sys.exit("error: no finished T-REX runs with --ranking gt or noisy in " + ", ".join(folders))
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -345,9 +348,21 @@ def noise_study(folders, out):
     for (env, stage, swaps), runs in sorted(levels.items()):
         correctness, distance = np.array(runs).T
         half = 1.96 * distance.std(ddof=1) / np.sqrt(len(runs)) if len(runs) > 1 else float("nan")
-        print(f"| {env} | {stage} | {swaps} | {len(runs)} | {correctness.mean():.3f} | {distance.mean():.2f} ± {half:.2f} |")
+        interval = "one run" if np.isnan(half) else f"± {half:.2f}"
+        print(f"| {env} | {stage} | {swaps} | {len(runs)} | {correctness.mean():.3f} | {distance.mean():.2f} {interval} |")
         ax.scatter(correctness, distance, color="0.7", s=12)
         ax.errorbar(correctness.mean(), distance.mean(), yerr=0 if np.isnan(half) else half, fmt="o", color="C0", capsize=3)
+    print(
+        "\n| run | swaps | total order correctness | Spearman held out | r̂ per state on random-policy states "
+        "| distance | true return |"
+    )
+    print("|---" * 7 + "|")
+    for *_, name, r in sorted(each, key=lambda run: run[:4]):
+        rw, p = r["reward"], r["policy"]
+        print(
+            f"| {name} | {r.get('noise_swaps') or 0} | {r['total_order_correctness']:.3f} | {rw['spearman_heldout']:.3f} "
+            f"| {rw['mean_reward_per_state_random']:+.2f} | {p['mean_distance']:.2f} | {p['mean_return']:.0f} |"
+        )
     ax.set_xlabel("total order correctness")
     ax.set_ylabel("forward distance")
     ax.set_title("T-REX under ranking noise (grey: each run; blue: mean, 95 % interval)")

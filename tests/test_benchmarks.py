@@ -174,7 +174,7 @@ def _results(folder, name, **fields):
     os.makedirs(folder / name)
     base = {"env": "Hopper-v5", "stage": 1, "algo": "trex", "ranking": "gt", "demos": {"best_distance": 2.0}}
     base["args"] = {"seed": 1, "run_name": name, "ctrl_cost": 0.1}
-    base["reward"] = {"val_accuracy": 0.9, "spearman_all": 0.5, "spearman_heldout": 0.5}
+    base["reward"] = {"val_accuracy": 0.9, "spearman_all": 0.5, "spearman_heldout": 0.5, "mean_reward_per_state_random": 0.1}
     base["seed"] = fields.get("args", base["args"]).get("seed", 1)
     (folder / name / "results.json").write_text(json.dumps({**base, **fields}))
 
@@ -268,16 +268,18 @@ def test_table5_lists_each_reward_ensemble_with_the_ppo_runs_on_it(tmp_path):
 
 
 def test_noise_study_groups_runs_by_level_and_refuses_mixed_configurations(tmp_path):
-    _results(tmp_path, "g1", policy={"mean_distance": 4.0}, noise_swaps=0, total_order_correctness=1.0)
-    _results(tmp_path, "g2", policy={"mean_distance": 6.0}, noise_swaps=0, total_order_correctness=1.0)
+    _results(tmp_path, "g1", policy={"mean_distance": 4.0, "mean_return": 900.0}, noise_swaps=0, total_order_correctness=1.0)
+    _results(tmp_path, "g2", policy={"mean_distance": 6.0, "mean_return": 1200.0}, noise_swaps=0, total_order_correctness=1.0)
     for i, (c, d) in enumerate([(0.9, 2.0), (0.8, 1.0)]):
-        _results(tmp_path, f"n{i}", ranking="noisy", noise_swaps=4, total_order_correctness=c, policy={"mean_distance": d})
+        policy = {"mean_distance": d, "mean_return": 100.0 * d}
+        _results(tmp_path, f"n{i}", ranking="noisy", noise_swaps=4, total_order_correctness=c, policy=policy)
     _results(tmp_path, "bco", algo="bco", policy={"mean_distance": 9.0})
     out = tmp_path / "noise.png"
     result = run_script("docs/collect_results.py", "--noise", str(tmp_path), str(out), cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "| Hopper-v5 | 1 | 0 | 2 | 1.000 | 5.00 ± 1.96 |" in result.stdout  # 1.96 * std(4, 6) / sqrt(2)
     assert "| Hopper-v5 | 1 | 4 | 2 | 0.850 | 1.50 ± 0.98 |" in result.stdout
+    assert "| n1 | 4 | 0.800 | 0.500 | +0.10 | 1.00 | 100 |" in result.stdout
     assert out.exists()
     # a run with other options than the rest is refused, not mixed into a level
     args = {"seed": 3, "run_name": "n3", "ctrl_cost": 0.1, "snippet_len": 50, "noise_swaps": 4}
