@@ -350,8 +350,11 @@ def noise_study(folders, out):
         half = 1.96 * distance.std(ddof=1) / np.sqrt(len(runs)) if len(runs) > 1 else float("nan")
         interval = "one run" if np.isnan(half) else f"± {half:.2f}"
         print(f"| {env} | {stage} | {swaps} | {len(runs)} | {correctness.mean():.3f} | {distance.mean():.2f} {interval} |")
-        ax.scatter(correctness, distance, color="0.7", s=12)
-        ax.errorbar(correctness.mean(), distance.mean(), yerr=0 if np.isnan(half) else half, fmt="o", color="C0", capsize=3)
+        first = not ax.collections
+        ax.scatter(correctness, distance, color="0.7", s=12, label="each run" if first else None)
+        yerr = 0 if np.isnan(half) else half
+        label = "mean of a level, 95 % interval" if first else None
+        ax.errorbar(correctness.mean(), distance.mean(), yerr=yerr, fmt="o", color="C0", capsize=3, label=label)
     print(
         "\n| run | swaps | total order correctness | Spearman held out | r̂ per state on random-policy states "
         "| distance | true return |"
@@ -363,9 +366,12 @@ def noise_study(folders, out):
             f"| {name} | {r.get('noise_swaps') or 0} | {r['total_order_correctness']:.3f} | {rw['spearman_heldout']:.3f} "
             f"| {rw['mean_reward_per_state_random']:+.2f} | {p['mean_distance']:.2f} | {p['mean_return']:.0f} |"
         )
+    for best in sorted({r["demos"]["best_distance"] for *_, r in each}):
+        ax.axhline(best, color="C3", linestyle="--", label=f"best demo ({best:.2f})")
     ax.set_xlabel("total order correctness")
     ax.set_ylabel("forward distance")
-    ax.set_title("T-REX under ranking noise (grey: each run; blue: mean, 95 % interval)")
+    ax.set_title("T-REX under ranking noise")
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)
