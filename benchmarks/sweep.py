@@ -69,8 +69,8 @@ class Args:
     noise_seeds: list[int] = field(default_factory=lambda: [1, 2, 3])
     """noise: runs per noise level, each learning its own ensemble (the paper: 9 per level)"""
     noise_swaps: list[int] = field(default_factory=lambda: [0, 1, 4, 10, 20, 50])
-    """noise: random adjacent swaps of the true order per level, 0 = the true order (on stage 1's 9 demos, a mean total
-    order correctness of 1.0, 0.97, 0.92, 0.86, 0.79, 0.67 over 200 draws; each run records its own in results.json)"""
+    """noise: random adjacent swaps of the true order per level, 0 = the true order (on stage 1's 9 demos one swap
+    leaves 35 of the 36 pairs right, 0.972; each run records its total order correctness in results.json)"""
     extra_args: str = ""
     """appended to every command, e.g. --extra-args="--total-timesteps 200000" for a quick pass over the grid (the "="
     lets the value start with --)"""

@@ -325,7 +325,6 @@ def noise_study(folders, out):
     """Paper §5.3, Fig. 5 (left): T-REX distance against total order correctness, one point per noise level (--noise-swaps;
     the true ranking is level 0) with the mean over its runs and a 95 % interval, beside every run; then a row per run
     with its reward's held-out Spearman and r_hat per state on a random policy's states."""
-    levels = {}  # (env, stage, swaps) -> [(correctness, mean distance)]
     each = []  # (env, stage, swaps, seed, run name, results)
     configs = {}  # (env, stage) -> (first run's name, its options but the per-run ones and the noise level)
     for run_dir in run_folders(folders):
@@ -336,12 +335,12 @@ def noise_study(folders, out):
             group, advice = f"{r['env']} stage {r['stage']}", "pass runs that differ only in seed and noise"
             require_one_config(configs, (r["env"], r["stage"]), os.path.basename(run_dir), config, group, advice)
             swaps = r["noise_swaps"] if r["ranking"] == "noisy" else 0
-            levels.setdefault((r["env"], r["stage"], swaps), []).append(
-                (r["total_order_correctness"], r["policy"]["mean_distance"])
-            )
             each.append((r["env"], r["stage"], swaps, r["seed"], os.path.basename(run_dir), r))
-    if not levels:
+    if not each:
         sys.exit("error: no finished T-REX runs with --ranking gt or noisy in " + ", ".join(folders))
+    levels = {}  # (env, stage, swaps) -> [(correctness, mean distance)]
+    for env, stage, swaps, _, _, r in each:
+        levels.setdefault((env, stage, swaps), []).append((r["total_order_correctness"], r["policy"]["mean_distance"]))
     fig, ax = plt.subplots(figsize=(6, 4))
     print("| env | stage | swaps | runs | total order correctness (mean) | distance: mean ± 95 % interval |")
     print("|---|---|---|---|---|---|")
