@@ -8,6 +8,7 @@
     python docs/collect_results.py --noise runs noise_study.png   # the noise study (paper §5.3): distance vs correctness
     python docs/collect_results.py --atari runs                   # paper Table 1: T-REX's best seed per game
     python docs/collect_results.py --atari-demos                  # each shipped Atari demo file beside the authors'
+    python docs/collect_results.py --atari-rewards docs/results atari_extrapolation.png   # each game's nets (Fig. 4)
 
 For each run: results.json and extrapolation.png (Atari: also attention.png) are copied, and
 learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
@@ -403,6 +404,51 @@ def atari_table(folders):
         )
 
 
+def atari_rewards(folders, out):
+    """Every game's --reward-only runs (our net, the authors' net): validation accuracy and Spearman with the true score
+    of the summed r_hat and of the mean r_hat per state, and one figure of both against the true score (paper Fig. 4),
+    each net's values min-max scaled to [0, 1] so that the two nets share the axes."""
+    runs = {}  # env -> [(net, results)]
+    for run_dir in run_folders(folders):
+        r = json.load(open(os.path.join(run_dir, "results.json")))
+        if r.get("algo") == "trex" and "NoFrameskip" in r.get("env", "") and r["args"].get("reward_only"):
+            model = r["args"].get("reward_model") or ""
+            net = "the authors'" if "icml2019_trex" in model else f"ours, seed {r['seed']}"
+            runs.setdefault(r["env"], []).append((net, r))
+    if not runs:
+        sys.exit("error: no Atari --reward-only runs (results.json) in " + ", ".join(folders))
+    print("| game | reward net | val accuracy | Spearman, summed r̂: all / demos / held out | mean r̂ per state: the same |")
+    print("|---|---|---|---|---|")
+    fig, axes = plt.subplots(len(runs), 2, figsize=(8, 2.6 * len(runs)), squeeze=False)
+    for row, (env, nets) in enumerate(sorted(runs.items())):
+        for net, r in sorted(nets, key=lambda n: n[0] == "the authors'"):
+            color = "C1" if net == "the authors'" else "C0"
+            rw = r["reward"]
+            cells = [
+                " / ".join(f"{rw[f'spearman_{part}{suffix}']:.2f}" for part in ("all", "demos", "heldout"))
+                for suffix in ("", "_per_state")
+            ]
+            print(f"| {env.split('NoFrameskip')[0]} | {net} | {rw['val_accuracy']:.3f} | {cells[0]} | {cells[1]} |")
+            trajs = rw["trajectories"]
+            true = np.array([t["true_return"] for t in trajs])
+            demo = np.array([t["demo"] for t in trajs])
+            for ax, key in zip(axes[row], ("predicted_return", "mean_predicted_reward")):
+                y = np.array([t[key] for t in trajs])
+                y = (y - y.min()) / max(y.max() - y.min(), 1e-12)
+                ax.scatter(true[demo], y[demo], color=color, s=14, label=f"{net}: demos")
+                ax.scatter(true[~demo], y[~demo], facecolors="none", edgecolors=color, s=14, label=f"{net}: held out")
+        axes[row][0].set_ylabel(f"{env.split('NoFrameskip')[0]}\nscaled r̂")
+        axes[row][0].set_title("summed r̂ (predicted return)", fontsize=9)
+        axes[row][1].set_title("mean r̂ per state", fontsize=9)
+        axes[row][1].legend(fontsize=6)
+    for ax in axes[-1]:
+        ax.set_xlabel("true game score")
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    print(f"wrote {out}")
+
+
 def atari_demo_table():
     """Each shipped Atari demo file's scores (the 12 demos, the held-out extrapolation set) beside the authors' demo
     scores per checkpoint (the scoreA/scoreB columns of their label CSV) and paper Table 1's best and average demo."""
@@ -441,6 +487,10 @@ def main(argv):
         return
     if argv[:1] == ["--atari-demos"]:
         atari_demo_table()
+        return
+    if argv[:1] == ["--atari-rewards"]:
+        folders = [a for a in argv[1:] if not a.endswith(".png")] or ["runs"]
+        atari_rewards(folders, next((a for a in argv[1:] if a.endswith(".png")), "atari_extrapolation.png"))
         return
     if argv[:1] == ["--atari"]:
         atari_table(argv[1:] or ["runs"])

@@ -312,6 +312,31 @@ def test_atari_table_reports_each_seed_and_the_best_per_game_and_budget(tmp_path
     ]
 
 
+def test_atari_rewards_table_names_each_net_and_skips_ppo_runs(tmp_path):
+    def run(name, model, spearman, reward_only=True):
+        os.makedirs(tmp_path / name)
+        trajs = [{"true_return": s, "predicted_return": -s, "mean_predicted_reward": s / 10, "demo": s < 3} for s in range(5)]
+        rw = {"val_accuracy": 0.9, "trajectories": trajs}
+        for part in ("all", "demos", "heldout"):
+            rw[f"spearman_{part}"], rw[f"spearman_{part}_per_state"] = -spearman, spearman
+        r = {"env": "PongNoFrameskip-v4", "algo": "trex", "seed": 1, "reward": rw}
+        r["args"] = {"reward_only": reward_only, "reward_model": model}
+        (tmp_path / name / "results.json").write_text(json.dumps(r))
+
+    run("ours", None, 0.5)
+    run("authors", "reference/icml2019_trex/pong_progress_masking.params", 1.0)
+    run("ppo", "runs/ours/reward_model.pt", 0.0, reward_only=False)  # PPO on a net: not a reward row
+    out = tmp_path / "fig.png"
+    result = run_script("docs/collect_results.py", "--atari-rewards", str(tmp_path), str(out), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    rows = [line for line in result.stdout.splitlines() if line.startswith("| Pong")]
+    assert rows == [
+        "| Pong | ours, seed 1 | 0.900 | -0.50 / -0.50 / -0.50 | 0.50 / 0.50 / 0.50 |",
+        "| Pong | the authors' | 0.900 | -1.00 / -1.00 / -1.00 | 1.00 / 1.00 / 1.00 |",
+    ]
+    assert out.stat().st_size > 0
+
+
 # ---- benchmarks/atari_stack_padding.py ----
 def test_stack_padding_scores_life_starts_with_zeros_and_with_the_first_frame_repeated(tiny_atari_demos, monkeypatch, capsys):
     import torch

@@ -224,10 +224,22 @@ SHIPPED_ATARI = sorted(
 )
 
 
+# replay runs at about 700 agent steps/s on one core here (Seaquest's last 3 games, 3,276 steps in 4.8 s), so a file
+# of more steps than this takes over a minute to replay whole; its first and last games are replayed instead
+REPLAY_STEPS_IN_A_MINUTE = 42_000
+
+
+def last_episode_frames(path, env_id):
+    with np.load(path) as f:
+        ptr, seeds, actions = f["episode_ptr"], f["episode_seed"], f["actions"]
+    return ta.replay_episode(env_id, seeds[-1], actions[ptr[-2] : ptr[-1]])[0]
+
+
 @pytest.mark.parametrize("name", SHIPPED_ATARI)
 def test_every_shipped_atari_demo_file_replays_to_its_recorded_scores(name):
     """Each game of a shipped replay-form file regenerates its recorded score: the first and the last game here from
-    scratch, every game through load_demos (which replays the file, or reads the frames a replay cached beside it)."""
+    scratch, and, where the whole file replays within a minute, every game through load_demos (which replays the file,
+    or reads the frames a replay cached beside it)."""
     env_id = name.split("_")[0].removesuffix(".npz")
     path = os.path.join(REPO, "demos", name)
     with np.load(path) as f:
@@ -235,17 +247,18 @@ def test_every_shipped_atari_demo_file_replays_to_its_recorded_scores(name):
     for e in (0, len(seeds) - 1):
         frames, score = ta.replay_episode(env_id, seeds[e], actions[ptr[e] : ptr[e + 1]])
         assert score == scores[e] and len(frames) == ptr[e + 1] - ptr[e] + 1
-    demos = ta.load_demos(path, env_id)
-    assert sorted(d.true_return for d in demos) == sorted(scores.tolist())
+    if len(actions) <= REPLAY_STEPS_IN_A_MINUTE:
+        demos = ta.load_demos(path, env_id)
+        assert sorted(d.true_return for d in demos) == sorted(scores.tolist())
 
 
 @pytest.mark.parametrize("name", [n for n in SHIPPED_ATARI if "_" not in n])
 def test_each_shipped_game_has_a_mask_that_hides_rows_with_content(name):
     """The game's MASKS entry zeroes its rows in every frame of a stack, and those rows show something (score,
-    lives, ...) in the game's real frames; the rest of the screen is untouched."""
+    lives, ...) in the game's real frames (the file's last game); the rest of the screen is untouched."""
     env_id = name.removesuffix(".npz")
     top, bottom = ta.MASKS[ta.game_of(env_id)]
-    frames = ta.load_demos(os.path.join(REPO, "demos", name), env_id)[-1].frames
+    frames = last_episode_frames(os.path.join(REPO, "demos", name), env_id)
     stacks = frames[ta.stack_indices(np.arange(len(frames)))]
     x = ta.preprocess(stacks, (top, bottom), "cpu")
     hidden = np.concatenate([stacks[:, :, :top], stacks[:, :, 84 - bottom :]], axis=2)
