@@ -1,4 +1,5 @@
 import csv
+import functools
 import json
 import os
 import re
@@ -229,10 +230,13 @@ SHIPPED_ATARI = sorted(
 REPLAY_STEPS_IN_A_MINUTE = 42_000
 
 
-def last_episode_frames(path, env_id):
-    with np.load(path) as f:
+@functools.cache
+def replay_shipped(name, e):
+    """Episode e of a shipped replay-form file, replayed from scratch: (frames, score); cached, so that the two tests
+    below replay a file's last game once."""
+    with np.load(os.path.join(REPO, "demos", name)) as f:
         ptr, seeds, actions = f["episode_ptr"], f["episode_seed"], f["actions"]
-    return ta.replay_episode(env_id, seeds[-1], actions[ptr[-2] : ptr[-1]])[0]
+    return ta.replay_episode(name.split("_")[0].removesuffix(".npz"), seeds[e], actions[ptr[e] : ptr[e + 1]])
 
 
 @pytest.mark.parametrize("name", SHIPPED_ATARI)
@@ -243,11 +247,11 @@ def test_every_shipped_atari_demo_file_replays_to_its_recorded_scores(name):
     env_id = name.split("_")[0].removesuffix(".npz")
     path = os.path.join(REPO, "demos", name)
     with np.load(path) as f:
-        ptr, seeds, actions, scores = f["episode_ptr"], f["episode_seed"], f["actions"], f["episode_return"]
-    for e in (0, len(seeds) - 1):
-        frames, score = ta.replay_episode(env_id, seeds[e], actions[ptr[e] : ptr[e + 1]])
+        ptr, num_steps, scores = f["episode_ptr"], len(f["actions"]), f["episode_return"]
+    for e in (0, len(scores) - 1):
+        frames, score = replay_shipped(name, e)
         assert score == scores[e] and len(frames) == ptr[e + 1] - ptr[e] + 1
-    if len(actions) <= REPLAY_STEPS_IN_A_MINUTE:
+    if num_steps <= REPLAY_STEPS_IN_A_MINUTE:
         demos = ta.load_demos(path, env_id)
         assert sorted(d.true_return for d in demos) == sorted(scores.tolist())
 
@@ -258,7 +262,8 @@ def test_each_shipped_game_has_a_mask_that_hides_rows_with_content(name):
     lives, ...) in the game's real frames (the file's last game); the rest of the screen is untouched."""
     env_id = name.removesuffix(".npz")
     top, bottom = ta.MASKS[ta.game_of(env_id)]
-    frames = last_episode_frames(os.path.join(REPO, "demos", name), env_id)
+    with np.load(os.path.join(REPO, "demos", name)) as f:
+        frames = replay_shipped(name, len(f["episode_return"]) - 1)[0]
     stacks = frames[ta.stack_indices(np.arange(len(frames)))]
     x = ta.preprocess(stacks, (top, bottom), "cpu")
     hidden = np.concatenate([stacks[:, :, :top], stacks[:, :, 84 - bottom :]], axis=2)
