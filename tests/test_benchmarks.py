@@ -359,6 +359,39 @@ def test_stack_padding_scores_life_starts_with_zeros_and_with_the_first_frame_re
     assert max(repeated) < 0.5 and out["per_life_lost_zero_padded"] > out["per_life_lost_first_frame_repeated"]
 
 
+def test_reward_along_game_windows_cover_each_replayed_game_and_reach_its_recorded_score(
+    tiny_atari_demos, tmp_path, monkeypatch
+):
+    import numpy as np
+    import torch
+
+    spec = importlib.util.spec_from_file_location("along", os.path.join(REPO, "benchmarks", "atari_reward_along_game.py"))
+    along = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(along)
+
+    class Brightness(torch.nn.Module):  # r_hat = mean brightness of the newest (masked) frame
+        def forward(self, x):
+            return x[:, -1].mean((1, 2))
+
+    monkeypatch.setattr(along.ta, "load_reward_model", lambda *a: Brightness())
+    out = tmp_path / "along.json"
+    along.main(along.Args(env="BreakoutNoFrameskip-v4", demos=str(tiny_atari_demos), episodes=5, window=40, out=str(out)))
+    report = json.loads(out.read_text())["episodes"]
+    with np.load(tiny_atari_demos) as f:
+        recorded = dict(zip(f["episode_name"], f["episode_return"]))
+        lengths = dict(zip(f["episode_name"], np.diff(f["episode_ptr"])))
+    assert [e["score"] for e in report] == sorted(recorded.values(), reverse=True)
+    assert sum(e["held_out"] for e in report) == 2
+    for episode in report:
+        windows = episode["windows"]
+        assert episode["score"] == recorded[episode["episode"]] == windows[-1]["score"][1]
+        assert windows[0]["steps"][0] == 0 and windows[-1]["steps"][1] == lengths[episode["episode"]]  # o_0..o_T
+        assert all(a["steps"][1] + 1 == b["steps"][0] for a, b in zip(windows, windows[1:]))
+        assert all(0 < w["mean_r_hat"] < 1 for w in windows)
+    missing = run_script("benchmarks/atari_reward_along_game.py", "--demos", str(tmp_path / "none.npz"), cwd=tmp_path)
+    assert missing.returncode != 0 and "not found" in missing.stderr.strip().splitlines()[-1]
+
+
 def test_atari_demo_table_reads_each_shipped_file_beside_the_authors_scores(tmp_path):
     result = run_script("docs/collect_results.py", "--atari-demos", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
