@@ -8,7 +8,8 @@
     python docs/collect_results.py --noise runs noise_study.png   # the noise study (paper §5.3): distance vs correctness
     python docs/collect_results.py --atari runs                   # paper Table 1: T-REX's best seed per game
     python docs/collect_results.py --atari-demos                  # each shipped Atari demo file beside the authors'
-    python docs/collect_results.py --atari-rewards docs/results atari_extrapolation.png   # each game's nets (Fig. 4)
+    python docs/collect_results.py --atari-rewards docs/results atari_extrapolation.png   # each game's nets (Fig. 4);
+        # also atari_attention.png beside it, every run's attention maps (App. G)
 
 For each run: results.json and extrapolation.png (Atari: also attention.png) are copied, and
 learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
@@ -19,6 +20,7 @@ and a row marked "in progress".
 """
 
 import csv
+import itertools
 import json
 import os
 import shutil
@@ -408,13 +410,15 @@ def atari_rewards(folders, out):
     """Every game's --reward-only runs (our net, the authors' net): validation accuracy and Spearman with the true score
     of the summed r_hat and of the mean r_hat per state, and one figure of both against the true score (paper Fig. 4),
     each net's values min-max scaled to [0, 1] so that the two nets share the axes."""
-    runs = {}  # env -> [(net, results)]
+    runs, attention = {}, {}  # env -> [(net, results)]; (env, net) -> the run's attention.png
     for run_dir in run_folders(folders):
         r = json.load(open(os.path.join(run_dir, "results.json")))
         if r.get("algo") == "trex" and "NoFrameskip" in r.get("env", "") and r["args"].get("reward_only"):
             model = r["args"].get("reward_model") or ""
             net = "the authors'" if "icml2019_trex" in model else f"ours, seed {r['seed']}"
             runs.setdefault(r["env"], []).append((net, r))
+            if os.path.exists(os.path.join(run_dir, "attention.png")):
+                attention[(r["env"], net)] = os.path.join(run_dir, "attention.png")
     if not runs:
         sys.exit("error: no Atari --reward-only runs (results.json) in " + ", ".join(folders))
     print("| game | reward net | val accuracy | Spearman, summed r̂: all / demos / held out | mean r̂ per state: the same |")
@@ -447,6 +451,20 @@ def atari_rewards(folders, out):
     fig.savefig(out, dpi=90)
     plt.close(fig)
     print(f"wrote {out}")
+    if attention:  # paper App. G: each net's attention maps, a row per game
+        envs, nets = sorted({e for e, _ in attention}), sorted({n for _, n in attention}, key=lambda n: n == "the authors'")
+        fig, axes = plt.subplots(len(envs), len(nets), figsize=(6 * len(nets), 3.4 * len(envs)), squeeze=False)
+        for (row, env), (col, net) in itertools.product(enumerate(envs), enumerate(nets)):
+            ax = axes[row][col]
+            ax.axis("off")
+            if (env, net) in attention:
+                ax.imshow(plt.imread(attention[(env, net)]))
+                ax.set_title(f"{env.split('NoFrameskip')[0]}, {net} net", fontsize=10)
+        attention_out = os.path.join(os.path.dirname(out), "atari_attention.png")
+        fig.tight_layout()
+        fig.savefig(attention_out, dpi=90)
+        plt.close(fig)
+        print(f"wrote {attention_out}")
 
 
 def atari_demo_table():

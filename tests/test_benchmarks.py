@@ -313,7 +313,10 @@ def test_atari_table_reports_each_seed_and_the_best_per_game_and_budget(tmp_path
 
 
 def test_atari_rewards_table_names_each_net_and_skips_ppo_runs(tmp_path):
-    def run(name, model, spearman, reward_only=True):
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    def run(name, model, spearman, color, reward_only=True):
         os.makedirs(tmp_path / name)
         trajs = [{"true_return": s, "predicted_return": -s, "mean_predicted_reward": s / 10, "demo": s < 3} for s in range(5)]
         rw = {"val_accuracy": 0.9, "trajectories": trajs}
@@ -322,10 +325,12 @@ def test_atari_rewards_table_names_each_net_and_skips_ppo_runs(tmp_path):
         r = {"env": "PongNoFrameskip-v4", "algo": "trex", "seed": 1, "reward": rw}
         r["args"] = {"reward_only": reward_only, "reward_model": model}
         (tmp_path / name / "results.json").write_text(json.dumps(r))
+        plt.imsave(tmp_path / name / "attention.png", np.full((8, 8, 3), color, np.float32))
 
-    run("ours", None, 0.5)
-    run("authors", "reference/icml2019_trex/pong_progress_masking.params", 1.0)
-    run("ppo", "runs/ours/reward_model.pt", 0.0, reward_only=False)  # PPO on a net: not a reward row
+    red, green, blue = (1, 0, 0), (0, 1, 0), (0, 0, 1)  # each run's attention.png: one colour
+    run("ours", None, 0.5, red)
+    run("authors", "reference/icml2019_trex/pong_progress_masking.params", 1.0, green)
+    run("ppo", "runs/ours/reward_model.pt", 0.0, blue, reward_only=False)  # PPO on a net: not a reward row
     out = tmp_path / "fig.png"
     result = run_script("docs/collect_results.py", "--atari-rewards", str(tmp_path), str(out), cwd=tmp_path)
     assert result.returncode == 0, result.stderr
@@ -335,6 +340,14 @@ def test_atari_rewards_table_names_each_net_and_skips_ppo_runs(tmp_path):
         "| Pong | the authors' | 0.900 | -1.00 / -1.00 / -1.00 | 1.00 / 1.00 / 1.00 |",
     ]
     assert out.stat().st_size > 0
+    grid = plt.imread(tmp_path / "atari_attention.png")[:, :, :3]  # one row (Pong): ours, then the authors'
+
+    def shows(image, color):
+        return bool((np.abs(image - np.array(color)).max(-1) < 0.1).any())
+
+    left, right = grid[:, : grid.shape[1] // 2], grid[:, grid.shape[1] // 2 :]
+    assert shows(left, red) and not shows(left, green) and shows(right, green) and not shows(right, red)
+    assert not shows(grid, blue)  # the PPO run's map is left out
 
 
 # ---- benchmarks/atari_stack_padding.py ----
