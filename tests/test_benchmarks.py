@@ -382,9 +382,9 @@ def test_reward_along_game_windows_cover_each_replayed_game_and_reach_its_record
     along = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(along)
 
-    class Brightness(torch.nn.Module):  # r_hat = mean brightness of the newest (masked) frame
+    class Brightness(torch.nn.Module):  # r_hat = mean brightness of the newest frame, >= 1 if Breakout's score rows show
         def forward(self, x):
-            return x[:, -1].mean((1, 2))
+            return x[:, -1, :10].sum((1, 2)) * 1000 + x[:, -1].mean((1, 2))
 
     monkeypatch.setattr(along.ta, "load_reward_model", lambda *a: Brightness())
     out = tmp_path / "along.json"
@@ -400,7 +400,7 @@ def test_reward_along_game_windows_cover_each_replayed_game_and_reach_its_record
         assert episode["score"] == recorded[episode["episode"]] == windows[-1]["score"][1]
         assert windows[0]["steps"][0] == 0 and windows[-1]["steps"][1] == lengths[episode["episode"]]  # o_0..o_T
         assert all(a["steps"][1] + 1 == b["steps"][0] for a, b in zip(windows, windows[1:]))
-        assert all(0 < w["mean_r_hat"] < 1 for w in windows)
+        assert all(0 < w["mean_r_hat"] < 1 for w in windows)  # the game's mask applied
     missing = run_script("benchmarks/atari_reward_along_game.py", "--demos", str(tmp_path / "none.npz"), cwd=tmp_path)
     assert missing.returncode != 0 and "not found" in missing.stderr.strip().splitlines()[-1]
 
