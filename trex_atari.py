@@ -385,18 +385,19 @@ def stack_indices(t):
 
 
 def replay_episode(env_id, seed, actions):
-    """Regenerate one episode's frames from its reset seed and actions; returns (frames, score)."""
+    """Regenerate one episode's frames from its reset seed and actions; returns (frames o_0..o_T, the true reward of
+    each step 1..T); the score is their sum."""
     env = make_env(env_id, training=False)()
     obs, _ = env.reset(seed=int(seed))
-    frames, score = [obs[-1]], 0.0
+    frames, rewards = [obs[-1]], []
     for action in actions:
         obs, reward, terminated, truncated, _ = env.step(int(action))
         frames.append(obs[-1])
-        score += reward
+        rewards.append(float(reward))
         if terminated or truncated:
             break
     env.close()
-    return np.asarray(frames), score
+    return np.asarray(frames), np.asarray(rewards)
 
 
 def load_demos(path, env_id):
@@ -468,7 +469,8 @@ def replay_all(data, meta, env_id, path):
     ptr, chunks, frame_ptr = data["episode_ptr"], [], [0]
     print(f"replaying {len(ptr) - 1} episodes of {path} (cached afterwards) ...", flush=True)
     for i in range(len(ptr) - 1):
-        frames, score = replay_episode(env_id, data["episode_seed"][i], data["actions"][ptr[i] : ptr[i + 1]])
+        frames, rewards = replay_episode(env_id, data["episode_seed"][i], data["actions"][ptr[i] : ptr[i + 1]])
+        score = rewards.sum()
         if score != data["episode_return"][i] or len(frames) != ptr[i + 1] - ptr[i] + 1:
             made_with = meta.get("versions", {}).get("ale_py", "?")
             raise UserError(

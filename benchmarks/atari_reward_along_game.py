@@ -36,21 +36,6 @@ class Args:
     """also write the rows to this JSON file"""
 
 
-def replay_with_rewards(env_id, seed, actions):
-    """One episode's newest frames o_0..o_T and the true reward of each step (0 before o_0)."""
-    env = ta.make_env(env_id, training=False)()
-    obs, _ = env.reset(seed=int(seed))
-    frames, rewards = [obs[-1]], [0.0]
-    for action in actions:
-        obs, reward, terminated, truncated, _ = env.step(int(action))
-        frames.append(obs[-1])
-        rewards.append(float(reward))
-        if terminated or truncated:
-            break
-    env.close()
-    return np.asarray(frames), np.asarray(rewards)
-
-
 def main(args):
     torch.set_num_threads(1)
     path = args.demos or ta.shipped_demos(args.env)
@@ -65,10 +50,10 @@ def main(args):
     ptr, report = data["episode_ptr"], []
     held_out = data.get("episode_extrapolation", np.zeros(len(ptr) - 1, bool))
     for i in np.argsort(-data["episode_return"], kind="stable")[: args.episodes]:
-        frames, rewards = replay_with_rewards(args.env, data["episode_seed"][i], data["actions"][ptr[i] : ptr[i + 1]])
-        score, r_hat = np.cumsum(rewards), ta.per_state_rewards(net, frames, mask, "cpu")
+        frames, rewards = ta.replay_episode(args.env, data["episode_seed"][i], data["actions"][ptr[i] : ptr[i + 1]])
+        score, r_hat = np.cumsum(np.concatenate([[0.0], rewards])), ta.per_state_rewards(net, frames, mask, "cpu")  # at o_t
         name, kind = str(data["episode_name"][i]), "held out" if held_out[i] else "demo"
-        values = {int(v): int(n) for v, n in zip(*np.unique(rewards, return_counts=True))}
+        values = {int(v): int(n) for v, n in zip(*np.unique(rewards, return_counts=True))}  # steps 1..T
         print(f"episode {name} ({kind}): score {score[-1]:.0f}, {len(frames) - 1} steps, step rewards (value: count) {values}")
         rows = []
         for start in range(0, len(frames), args.window):

@@ -236,7 +236,8 @@ def replay_shipped(name, e):
     below replay a file's last game once."""
     with np.load(os.path.join(REPO, "demos", name)) as f:
         ptr, seeds, actions = f["episode_ptr"], f["episode_seed"], f["actions"]
-    return ta.replay_episode(name.split("_")[0].removesuffix(".npz"), seeds[e], actions[ptr[e] : ptr[e + 1]])
+    frames, rewards = ta.replay_episode(name.split("_")[0].removesuffix(".npz"), seeds[e], actions[ptr[e] : ptr[e + 1]])
+    return frames, rewards.sum()
 
 
 @pytest.mark.parametrize("name", SHIPPED_ATARI)
