@@ -468,8 +468,9 @@ def atari_rewards(folders, out):
 
 
 def atari_demo_table():
-    """Each shipped Atari demo file's scores (the 12 demos, the held-out extrapolation set) beside the authors' demo
-    scores per checkpoint (the scoreA/scoreB columns of their label CSV) and paper Table 1's best and average demo."""
+    """A row per paper game: its shipped demo file's scores (the 12 demos, the held-out extrapolation set), or "no demo
+    file yet", beside the authors' demo scores per checkpoint (the scoreA/scoreB columns of their label CSV) and paper
+    Table 1's best and average demo."""
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     print(
         "| game | our 12 demos: range, mean | our extrapolation set: range, mean (games) "
@@ -478,21 +479,22 @@ def atari_demo_table():
     print("|---|---|---|---|---|")
     for env, paper in PAPER_ATARI.items():
         path = os.path.join(repo, "demos", f"{env}.npz")
-        if not os.path.exists(path):
-            continue
-        with np.load(path) as f:
-            scores, held_out = f["episode_return"], f["episode_extrapolation"]
-        demos, extra = scores[~held_out], scores[held_out]
+        ours = "no demo file yet | —"
+        if os.path.exists(path):
+            with np.load(path) as f:
+                scores, held_out = f["episode_return"], f["episode_extrapolation"]
+            demos, extra = scores[~held_out], scores[held_out]
+            ours = (
+                f"{demos.min():g}..{demos.max():g}, {demos.mean():.1f} | "
+                f"{extra.min():g}..{extra.max():g}, {extra.mean():.1f} ({len(extra)})"
+            )
         game = env.split("NoFrameskip")[0].lower()
         labels = os.path.join(repo, "reference", "icml2019_trex", f"{game}_human_rankings.csv")
         authors = {}
         for row in csv.DictReader(open(labels)):
             authors[row["A"]], authors[row["B"]] = float(row["scoreA"]), float(row["scoreB"])
         a = np.array(list(authors.values()))
-        print(
-            f"| {env} | {demos.min():g}..{demos.max():g}, {demos.mean():.1f} | {extra.min():g}..{extra.max():g}, "
-            f"{extra.mean():.1f} ({len(extra)}) | {a.min():g}..{a.max():g}, {a.mean():.1f} | {paper[0]:g}, {paper[1]:g} |"
-        )
+        print(f"| {env} | {ours} | {a.min():g}..{a.max():g}, {a.mean():.1f} | {paper[0]:g}, {paper[1]:g} |")
 
 
 def main(argv):

@@ -405,10 +405,15 @@ def test_reward_along_game_windows_cover_each_replayed_game_and_reach_its_record
     assert missing.returncode != 0 and "not found" in missing.stderr.strip().splitlines()[-1]
 
 
-def test_atari_demo_table_reads_each_shipped_file_beside_the_authors_scores(tmp_path):
+def test_atari_demo_table_has_a_row_per_paper_game_with_each_shipped_file_beside_the_authors_scores(tmp_path):
     result = run_script("docs/collect_results.py", "--atari-demos", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     rows = {line.split(" | ")[0].strip("| "): line for line in result.stdout.splitlines()[2:]}
+    games = ("BeamRider", "Breakout", "Enduro", "Hero", "Pong", "Qbert", "Seaquest", "SpaceInvaders")
+    assert sorted(rows) == [f"{g}NoFrameskip-v4" for g in games]
+    for env, row in rows.items():  # a game without a shipped file still shows the authors' scores
+        shipped = os.path.exists(os.path.join(REPO, "demos", f"{env}.npz"))
+        assert ("no demo file yet" in row) != shipped and row.count("..") == (3 if shipped else 1)
     # shipped Breakout: demos 0..29 (mean 11.75), 51 extrapolation games; the authors' label CSV: 0..32, mean 14.5
     assert (
         rows["BreakoutNoFrameskip-v4"]
