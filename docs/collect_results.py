@@ -406,10 +406,25 @@ def atari_table(folders):
         )
 
 
+def spearman(x, y):
+    """Spearman's rho, ties sharing their mean rank."""
+
+    def ranks(v):
+        v = np.asarray(v, dtype=float)
+        r = np.empty(len(v))
+        r[np.argsort(v, kind="stable")] = np.arange(len(v))
+        for value in np.unique(v):
+            r[v == value] = r[v == value].mean()
+        return r
+
+    return float(np.corrcoef(ranks(x), ranks(y))[0, 1])
+
+
 def atari_rewards(folders, out):
     """Every game's --reward-only runs (our net, the authors' net): validation accuracy and Spearman with the true score
-    of the summed r_hat and of the mean r_hat per state, and one figure of both against the true score (paper Fig. 4),
-    each net's values min-max scaled to [0, 1] so that the two nets share the axes."""
+    of the summed r_hat and of the mean r_hat per state, beside that of the game length alone (the pair loss leaves a
+    constant in r_hat open, and the summed r_hat carries it times the length), and one figure of both against the true
+    score (paper Fig. 4), each net's values min-max scaled to [0, 1] so that the two nets share the axes."""
     runs, attention = {}, {}  # env -> [(net, results)]; (env, net) -> the run's attention.png
     for run_dir in run_folders(folders):
         r = json.load(open(os.path.join(run_dir, "results.json")))
@@ -421,8 +436,11 @@ def atari_rewards(folders, out):
                 attention[(r["env"], net)] = os.path.join(run_dir, "attention.png")
     if not runs:
         sys.exit("error: no Atari --reward-only runs (results.json) in " + ", ".join(folders))
-    print("| game | reward net | val accuracy | Spearman, summed r̂: all / demos / held out | mean r̂ per state: the same |")
-    print("|---|---|---|---|---|")
+    print(
+        "| game | reward net | val accuracy | Spearman, summed r̂: all / demos / held out | mean r̂ per state: the same "
+        "| game length: the same |"
+    )
+    print("|---|---|---|---|---|---|")
     fig, axes = plt.subplots(len(runs), 2, figsize=(8, 2.6 * len(runs)), squeeze=False)
     for row, (env, nets) in enumerate(sorted(runs.items())):
         for net, r in sorted(nets, key=lambda n: n[0] == "the authors'"):
@@ -432,10 +450,13 @@ def atari_rewards(folders, out):
                 " / ".join(f"{rw[f'spearman_{part}{suffix}']:.2f}" for part in ("all", "demos", "heldout"))
                 for suffix in ("", "_per_state")
             ]
-            print(f"| {env.split('NoFrameskip')[0]} | {net} | {rw['val_accuracy']:.3f} | {cells[0]} | {cells[1]} |")
             trajs = rw["trajectories"]
             true = np.array([t["true_return"] for t in trajs])
             demo = np.array([t["demo"] for t in trajs])
+            length = np.array([t["length"] for t in trajs])
+            by_length = " / ".join(f"{spearman(length[m], true[m]):.2f}" for m in (demo | ~demo, demo, ~demo))
+            game = env.split("NoFrameskip")[0]
+            print(f"| {game} | {net} | {rw['val_accuracy']:.3f} | {cells[0]} | {cells[1]} | {by_length} |")
             for ax, key in zip(axes[row], ("predicted_return", "mean_predicted_reward")):
                 y = np.array([t[key] for t in trajs])
                 y = (y - y.min()) / max(y.max() - y.min(), 1e-12)

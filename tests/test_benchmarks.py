@@ -318,7 +318,11 @@ def test_atari_rewards_table_names_each_net_and_skips_ppo_runs(tmp_path):
 
     def run(name, model, spearman, color, reward_only=True):
         os.makedirs(tmp_path / name)
-        trajs = [{"true_return": s, "predicted_return": -s, "mean_predicted_reward": s / 10, "demo": s < 3} for s in range(5)]
+        lengths = (10, 30, 20, 50, 40)  # Spearman with the scores 0..4: all 0.8, the demos (0..2) 0.5, held out (3, 4) -1
+        trajs = [
+            {"true_return": s, "predicted_return": -s, "mean_predicted_reward": s / 10, "length": n, "demo": s < 3}
+            for s, n in enumerate(lengths)
+        ]
         rw = {"val_accuracy": 0.9, "trajectories": trajs}
         for part in ("all", "demos", "heldout"):
             rw[f"spearman_{part}"], rw[f"spearman_{part}_per_state"] = -spearman, spearman
@@ -336,8 +340,8 @@ def test_atari_rewards_table_names_each_net_and_skips_ppo_runs(tmp_path):
     assert result.returncode == 0, result.stderr
     rows = [line for line in result.stdout.splitlines() if line.startswith("| Pong")]
     assert rows == [
-        "| Pong | ours, seed 1 | 0.900 | -0.50 / -0.50 / -0.50 | 0.50 / 0.50 / 0.50 |",
-        "| Pong | the authors' | 0.900 | -1.00 / -1.00 / -1.00 | 1.00 / 1.00 / 1.00 |",
+        "| Pong | ours, seed 1 | 0.900 | -0.50 / -0.50 / -0.50 | 0.50 / 0.50 / 0.50 | 0.80 / 0.50 / -1.00 |",
+        "| Pong | the authors' | 0.900 | -1.00 / -1.00 / -1.00 | 1.00 / 1.00 / 1.00 | 0.80 / 0.50 / -1.00 |",
     ]
     assert out.stat().st_size > 0
     grid = plt.imread(tmp_path / "atari_attention.png")[:, :, :3]  # one row (Pong): ours, then the authors'
