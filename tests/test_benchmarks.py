@@ -64,10 +64,11 @@ def test_atari_grid_runs_three_ppo_seeds_on_one_reward_per_game_and_needs_the_de
         assert sorted(_arg(r, "--seed") for r in ppo) == ["1", "2", "3"]  # paper Table 1: best of 3 seeds
         assert {_arg(r, "--reward-model") for r in ppo} == {os.path.join("runs", reward.name, "reward_model.pt")}
         assert all(_arg(r, "--env") == _arg(reward, "--env") and "--total-timesteps" not in r.argv for r in ppo)
-    result = run_script("benchmarks/sweep.py", "atari", "--games", "PongNoFrameskip-v4", "--dry-run", cwd=tmp_path)
+    # a game that ships no demo file (Ms. Pac-Man is only an Atari Grand Challenge game, whose file is <env>_agc.npz)
+    result = run_script("benchmarks/sweep.py", "atari", "--games", "MsPacmanNoFrameskip-v4", "--dry-run", cwd=tmp_path)
     assert result.returncode == 1 and result.stderr.strip().splitlines() == [
-        "error: no demo file demos/PongNoFrameskip-v4.npz (1 of the games lack one); make it with python "
-        "gen_demos_ppo.py --env PongNoFrameskip-v4, or choose --games from those in demos/"
+        "error: no demo file demos/MsPacmanNoFrameskip-v4.npz (1 of the games lack one); make it with python "
+        "gen_demos_ppo.py --env MsPacmanNoFrameskip-v4, or choose --games from those in demos/"
     ]
 
 
