@@ -7,6 +7,7 @@
     python docs/collect_results.py --ablation                     # the MuJoCo ablation (docs/results/mujoco_ablation.json)
     python docs/collect_results.py --noise runs noise_study.png   # the noise study (paper §5.3): distance vs correctness
     python docs/collect_results.py --atari runs                   # paper Table 1: T-REX's best seed per game
+    python docs/collect_results.py --atari-curves docs/results/<run> ...  # their learning_curve.json per 100k steps
     python docs/collect_results.py --atari-demos                  # each shipped Atari demo file beside the authors'
     python docs/collect_results.py --atari-rewards docs/results atari_extrapolation.png   # each game's nets (Fig. 4);
         # also atari_attention.png beside it, every run's attention maps (App. G)
@@ -15,7 +16,8 @@ For each run: results.json and extrapolation.png (Atari: also attention.png) are
 learning_curve.png is drawn from the TensorBoard events (MuJoCo: true forward distance, Atari: true
 full-game score; beside it the learned return of the training episodes and, with --true-reward-run,
 the demonstrator's PPO on the true reward); MuJoCo also return_curve.png, the true return beside the learned
-return. An Atari run whose PPO is still going gets its curve so far
+return. Atari also writes learning_curve.json, the same curves as means per 100k agent steps, which --atari-curves
+prints side by side for several runs. An Atari run whose PPO is still going gets its curve so far
 and a row marked "in progress".
 """
 
@@ -100,10 +102,18 @@ def plot_learning_curve(events, true_tag, true_label, best_demo, title, path, tr
 
 
 def mean_per_window(events, tag, window=500_000):
-    """Mean of a per-game tag over the training games in each window of agent steps."""
+    """Mean of a per-game tag over the training games in each window of agent steps (None where no game ended)."""
     series = without_replayed(events.Scalars(tag))
     steps, values = np.array([e.step for e in series]), np.array([e.value for e in series])
-    return [f"{values[(steps > a) & (steps <= a + window)].mean():.1f}" for a in range(0, int(steps.max()), window)]
+    means = [values[(steps > a) & (steps <= a + window)] for a in range(0, int(steps.max()), window)]
+    return [round(float(m.mean()), 2) if len(m) else None for m in means]
+
+
+def shown(means):
+    return ", ".join("—" if m is None else f"{m:.1f}" for m in means)
+
+
+CURVE_WINDOW = 100_000  # learning_curve.json: the training games' means per this many agent steps
 
 
 def collect_atari(run_dir, out, true_reward_run):
@@ -126,12 +136,20 @@ def collect_atari(run_dir, out, true_reward_run):
             os.path.join(out, "learning_curve.png"),
             true_reward_events,
         )
-        score = ", ".join(mean_per_window(events, "charts/episodic_return"))
+        curves = {"window": CURVE_WINDOW, "trex": {}, "true_reward_run": {}}
+        for key, source in (("trex", events), ("true_reward_run", true_reward_events)):
+            for name, tag in (("true_score", "charts/episodic_return"), ("learned_return", "charts/learned_episodic_return")):
+                if source and tag in source.Tags()["scalars"]:
+                    curves[key][name] = mean_per_window(source, tag, CURVE_WINDOW)
+        with open(os.path.join(out, "learning_curve.json.tmp"), "w") as f:
+            json.dump(curves, f, indent=1)
+        os.replace(os.path.join(out, "learning_curve.json.tmp"), os.path.join(out, "learning_curve.json"))
         print(
-            f"training games, mean per 500k agent steps: T-REX score {score}"
-            f", learned return {', '.join(mean_per_window(events, 'charts/learned_episodic_return'))}"
+            "training games, mean per 500k agent steps: "
+            f"T-REX score {shown(mean_per_window(events, 'charts/episodic_return'))}"
+            f", learned return {shown(mean_per_window(events, 'charts/learned_episodic_return'))}"
             + (
-                f"; PPO on the true score: score {', '.join(mean_per_window(true_reward_events, 'charts/episodic_return'))}"
+                f"; PPO on the true score: score {shown(mean_per_window(true_reward_events, 'charts/episodic_return'))}"
                 if true_reward_events
                 else ""
             )
@@ -151,6 +169,29 @@ def collect_atari(run_dir, out, true_reward_run):
         f"| {r['env']} | {r['seed']} | {r['demos']['best_return']:g} | {policy} | {rw['val_accuracy']:.3f} "
         f"| {spearman[0]} | {spearman[1]} |"
     )
+
+
+def atari_curves(run_dirs):
+    """Each run's learning_curve.json side by side: the training games' true score and learned return per window."""
+    if not run_dirs:
+        sys.exit("error: --atari-curves needs run folders, e.g. docs/results/BreakoutNoFrameskip-v4__trex__gt__prefix__1")
+    columns = []
+    for run_dir in run_dirs:
+        path = os.path.join(run_dir, "learning_curve.json")
+        if not os.path.exists(path):
+            sys.exit(f"error: {path} not found; run `python docs/collect_results.py runs/<run>` on the run first")
+        curves = json.load(open(path))
+        name = os.path.basename(os.path.normpath(run_dir))
+        for key, label in (("trex", name), ("true_reward_run", "PPO on the true score")):
+            for curve, values in curves[key].items():
+                columns.append((f"{label}: {curve.replace('_', ' ')}", values))
+    window = curves["window"]
+    rows = max(len(values) for _, values in columns)
+    print("| agent steps | " + " | ".join(label for label, _ in columns) + " |")
+    print("|---" * (len(columns) + 1) + "|")
+    for i in range(rows):
+        cells = [shown(values[i : i + 1]) if i < len(values) else "" for _, values in columns]
+        print(f"| {i * window / 1e6:g}–{(i + 1) * window / 1e6:g}M | " + " | ".join(cells) + " |")
 
 
 def run_folders(folders):
@@ -525,6 +566,9 @@ def main(argv):
     if argv[:1] == ["--ablation"]:  # default: the spec and the run folders in docs/results
         results = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
         ablation(argv[1] if len(argv) > 1 else os.path.join(results, "mujoco_ablation.json"), argv[2:] or [results])
+        return
+    if argv[:1] == ["--atari-curves"]:
+        atari_curves(argv[1:])
         return
     if argv[:1] == ["--atari-demos"]:
         atari_demo_table()

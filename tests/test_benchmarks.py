@@ -355,6 +355,41 @@ def test_atari_rewards_table_names_each_net_and_skips_ppo_runs(tmp_path):
     assert not shows(grid, blue)  # the PPO run's map is left out
 
 
+def test_atari_curves_are_means_per_window_of_the_games_the_run_went_on_from_and_print_side_by_side(tmp_path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    spec = importlib.util.spec_from_file_location("collect", os.path.join(REPO, "docs", "collect_results.py"))
+    collect = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(collect)
+    writer = SummaryWriter(str(tmp_path / "events"))
+    # a run stopped after step 160k and resumed from a checkpoint at 120k: its games from 140k on replace the first copy's
+    for step, score in ((50_000, 1.0), (150_000, 100.0), (160_000, 100.0), (140_000, 3.0), (170_000, 5.0), (350_000, 7.0)):
+        writer.add_scalar("charts/episodic_return", score, step)
+    writer.close()
+    events = collect.EventAccumulator(str(tmp_path / "events")).Reload()
+    assert collect.mean_per_window(events, "charts/episodic_return", 100_000) == [1.0, 4.0, None, 7.0]
+
+    def run(name, trex, true_reward_run):
+        os.makedirs(tmp_path / name)
+        curves = {"window": 100_000, "trex": trex, "true_reward_run": true_reward_run}
+        (tmp_path / name / "learning_curve.json").write_text(json.dumps(curves))
+
+    run("ours", {"true_score": [1.0, 4.0, None, 7.0], "learned_return": [10.0, 20.0, None, 30.0]}, {})
+    run("authors", {"true_score": [2.0, 6.0]}, {"true_score": [3.0, 9.0, 12.0]})
+    result = run_script("docs/collect_results.py", "--atari-curves", "ours", "authors", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines() == [
+        "| agent steps | ours: true score | ours: learned return | authors: true score | PPO on the true score: true score |",
+        "|---|---|---|---|---|",
+        "| 0–0.1M | 1.0 | 10.0 | 2.0 | 3.0 |",
+        "| 0.1–0.2M | 4.0 | 20.0 | 6.0 | 9.0 |",
+        "| 0.2–0.3M | — | — |  | 12.0 |",
+        "| 0.3–0.4M | 7.0 | 30.0 |  |  |",
+    ]
+    missing = run_script("docs/collect_results.py", "--atari-curves", "ours", "nowhere", cwd=tmp_path)
+    assert missing.returncode != 0 and "nowhere/learning_curve.json not found" in missing.stderr
+
+
 # ---- benchmarks/atari_stack_padding.py ----
 def test_stack_padding_scores_life_starts_with_zeros_and_with_the_first_frame_repeated(tiny_atari_demos, monkeypatch, capsys):
     import torch
