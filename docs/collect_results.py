@@ -47,6 +47,7 @@ PAPER = {
     ("Ant-v5", 2): (54.64, 7.34, 1.28, 26.56, 5.84),
 }
 METHODS = ("T-REX", "T-REX (time-ordered)", "BCO", "GAIL")  # in PAPER's order after the best demo
+CURVE_WINDOW = 100_000  # an Atari run's learning_curve.json: its training games' means per this many agent steps
 
 
 # paper Table 1 (Atari score): best demo, average demo, T-REX (the best of 3 seeds, 30 games each)
@@ -110,10 +111,8 @@ def mean_per_window(events, tag, window=500_000):
 
 
 def shown(means):
+    """Window means as one line of text, "—" for a window in which no game ended."""
     return ", ".join("—" if m is None else f"{m:.1f}" for m in means)
-
-
-CURVE_WINDOW = 100_000  # learning_curve.json: the training games' means per this many agent steps
 
 
 def collect_atari(run_dir, out, true_reward_run):
