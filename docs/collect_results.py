@@ -135,7 +135,8 @@ def collect_atari(run_dir, out, true_reward_run):
             os.path.join(out, "learning_curve.png"),
             true_reward_events,
         )
-        curves = {"window": CURVE_WINDOW, "trex": {}, "true_reward_run": {}}
+        true_reward_run_name = os.path.basename(os.path.normpath(true_reward_run)) if true_reward_run else None
+        curves = {"window": CURVE_WINDOW, "trex": {}, "true_reward_run": {}, "true_reward_run_name": true_reward_run_name}
         for key, source in (("trex", events), ("true_reward_run", true_reward_events)):
             for name, tag in (("true_score", "charts/episodic_return"), ("learned_return", "charts/learned_episodic_return")):
                 if source and tag in source.Tags()["scalars"]:
@@ -174,16 +175,20 @@ def atari_curves(run_dirs):
     """Each run's learning_curve.json side by side: the training games' true score and learned return per window."""
     if not run_dirs:
         sys.exit("error: --atari-curves needs run folders, e.g. docs/results/BreakoutNoFrameskip-v4__trex__gt__prefix__1")
-    columns = []
+    columns, true_reward_runs = [], set()
     for run_dir in run_dirs:
         path = os.path.join(run_dir, "learning_curve.json")
         if not os.path.exists(path):
             sys.exit(f"error: {path} not found; run `python docs/collect_results.py runs/<run>` on the run first")
         curves = json.load(open(path))
         name = os.path.basename(os.path.normpath(run_dir))
-        for key, label in (("trex", name), ("true_reward_run", "PPO on the true score")):
+        true_reward_run = curves["true_reward_run_name"]
+        for key, label in (("trex", name), ("true_reward_run", f"{true_reward_run} (PPO on the true score)")):
+            if key == "true_reward_run" and true_reward_run in true_reward_runs:
+                continue  # collected beside several runs, shown once
             for curve, values in curves[key].items():
                 columns.append((f"{label}: {curve.replace('_', ' ')}", values))
+        true_reward_runs.add(true_reward_run)
     window = curves["window"]
     rows = max(len(values) for _, values in columns)
     print("| agent steps | " + " | ".join(label for label, _ in columns) + " |")

@@ -369,22 +369,25 @@ def test_atari_curves_are_means_per_window_of_the_games_the_run_went_on_from_and
     events = collect.EventAccumulator(str(tmp_path / "events")).Reload()
     assert collect.mean_per_window(events, "charts/episodic_return", 100_000) == [1.0, 4.0, None, 7.0]
 
-    def run(name, trex, true_reward_run):
+    def run(name, trex, true_reward_run, true_reward_run_name):
         os.makedirs(tmp_path / name)
         curves = {"window": 100_000, "trex": trex, "true_reward_run": true_reward_run}
+        curves["true_reward_run_name"] = true_reward_run_name
         (tmp_path / name / "learning_curve.json").write_text(json.dumps(curves))
 
-    run("ours", {"true_score": [1.0, 4.0, None, 7.0], "learned_return": [10.0, 20.0, None, 30.0]}, {})
-    run("authors", {"true_score": [2.0, 6.0]}, {"true_score": [3.0, 9.0, 12.0]})
-    result = run_script("docs/collect_results.py", "--atari-curves", "ours", "authors", cwd=tmp_path)
+    run("ours", {"true_score": [1.0, 4.0, None, 7.0], "learned_return": [10.0, 20.0, None, 30.0]}, {}, None)
+    run("authors", {"true_score": [2.0, 6.0]}, {"true_score": [3.0, 9.0, 12.0]}, "ppo")
+    run("long", {"true_score": [0.0]}, {"true_score": [3.0, 9.0, 12.0]}, "ppo")  # the same PPO run, shown once
+    result = run_script("docs/collect_results.py", "--atari-curves", "ours", "authors", "long", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert result.stdout.splitlines() == [
-        "| agent steps | ours: true score | ours: learned return | authors: true score | PPO on the true score: true score |",
-        "|---|---|---|---|---|",
-        "| 0–0.1M | 1.0 | 10.0 | 2.0 | 3.0 |",
-        "| 0.1–0.2M | 4.0 | 20.0 | 6.0 | 9.0 |",
-        "| 0.2–0.3M | — | — |  | 12.0 |",
-        "| 0.3–0.4M | 7.0 | 30.0 |  |  |",
+        "| agent steps | ours: true score | ours: learned return | authors: true score "
+        "| ppo (PPO on the true score): true score | long: true score |",
+        "|---|---|---|---|---|---|",
+        "| 0–0.1M | 1.0 | 10.0 | 2.0 | 3.0 | 0.0 |",
+        "| 0.1–0.2M | 4.0 | 20.0 | 6.0 | 9.0 |  |",
+        "| 0.2–0.3M | — | — |  | 12.0 |  |",
+        "| 0.3–0.4M | 7.0 | 30.0 |  |  |  |",
     ]
     missing = run_script("docs/collect_results.py", "--atari-curves", "ours", "nowhere", cwd=tmp_path)
     assert missing.returncode != 0 and "nowhere/learning_curve.json not found" in missing.stderr
