@@ -1125,13 +1125,7 @@ def run(args):
     if min(args.num_pairs, args.num_val_pairs, args.reward_steps, args.reward_batch_size) < 1:
         raise UserError("--num-pairs, --num-val-pairs, --reward-steps and --reward-batch-size must be at least 1")
 
-    demos = load_demos(args.demos, args.env)
-    train_demos = [d for d in demos if not d.extrapolation]
-    if len(train_demos) < 2:
-        raise UserError(f"need at least 2 demos, but '{args.demos}' holds {len(train_demos)}")
-    ranked_pairs = read_preferences(args.preferences, train_demos) if args.preferences else ranked_pairs_by_score(train_demos)
-    if not ranked_pairs:
-        raise UserError(f"all demos in '{args.demos}' have the same score; nothing to rank")
+    # the run folder is checked before the demos are replayed (a minute for a long game)
     ranking = "preferences" if args.preferences else "gt"
     run_name = args.run_name or f"{args.env}__trex__{ranking}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
@@ -1140,6 +1134,14 @@ def run(args):
     reward_path = os.path.join(run_dir, "reward_model.pt")
     if not args.resume and os.path.exists(reward_path):
         raise UserError(f"{run_dir} already holds a run; pass --resume to continue it, or another --run-name")
+
+    demos = load_demos(args.demos, args.env)
+    train_demos = [d for d in demos if not d.extrapolation]
+    if len(train_demos) < 2:
+        raise UserError(f"need at least 2 demos, but '{args.demos}' holds {len(train_demos)}")
+    ranked_pairs = read_preferences(args.preferences, train_demos) if args.preferences else ranked_pairs_by_score(train_demos)
+    if not ranked_pairs:
+        raise UserError(f"all demos in '{args.demos}' have the same score; nothing to rank")
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)

@@ -361,6 +361,8 @@ def test_a_reward_model_that_fails_to_load_leaves_no_run_folder(tiny_atari_demos
         (["--env", "Pacman3000-v9"], "unknown env"),
         (["--env", "AsterixNoFrameskip-v4", "--demos", "nope.npz"], "demo file 'nope.npz' not found"),
         (["--total-timesteps", "2000", "--anneal-timesteps", "1000"], "--anneal-timesteps 1000 is below"),
+        # checked before the demos are replayed, so a mistyped --run-name fails at once
+        (["--demos", "nope.npz", "--resume"], "--resume: no run folder runs/bad"),
     ],
 )
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
