@@ -208,7 +208,9 @@ def test_rollout_reward_in_one_pass_equals_the_per_step_reward(rl_reward):
     batched = tm.LearnedReward(ensemble, rl_reward, 0.1)(obs, action)
     per_step = tm.LearnedReward(ensemble, rl_reward, 0.1)
     stepwise = np.concatenate([per_step(obs[t : t + 1], action[t : t + 1]) for t in range(50)])
-    np.testing.assert_allclose(batched, stepwise, rtol=1e-6, atol=1e-7)
+    # float32 matmuls sum in an order that depends on the batch size and the CPU (1.2e-7 apart on rewards of ~0.1 seen
+    # on one machine); a running-stats error would be 1e-3 or more
+    np.testing.assert_allclose(batched, stepwise, rtol=1e-5, atol=1e-6)
 
 
 def test_running_std_rewards_follow_the_authors_wrapper():
