@@ -115,17 +115,22 @@ def shown(means):
     return ", ".join("—" if m is None else f"{m:.1f}" for m in means)
 
 
+def load_events(run_dir):
+    """Every scalar point of a run's TensorBoard events (the default keeps a random 10,000 per tag)."""
+    return EventAccumulator(run_dir, size_guidance={"scalars": 0}).Reload()
+
+
 def collect_atari(run_dir, out, true_reward_run):
     """Atari T-REX: paper Table 1 reports the mean score of the final policy (Breakout 221.3, best demo 32)."""
     for f in ("results.json", "extrapolation.png", "attention.png"):
         if os.path.exists(os.path.join(run_dir, f)) and not os.path.samefile(run_dir, out):
             shutil.copy(os.path.join(run_dir, f), out)
     r = json.load(open(os.path.join(run_dir, "results.json")))
-    events = EventAccumulator(run_dir).Reload()
+    events = load_events(run_dir)
     rw, p = r["reward"], r["policy"]
     policy = "not run"
     if "charts/episodic_return" in events.Tags()["scalars"]:
-        true_reward_events = EventAccumulator(true_reward_run).Reload() if true_reward_run else None
+        true_reward_events = load_events(true_reward_run) if true_reward_run else None
         plot_learning_curve(
             events,
             "charts/episodic_return",
@@ -620,7 +625,7 @@ def main(argv):
             if not os.path.samefile(run_dir, out):  # a folder already in docs/results: only the tables
                 shutil.copy(os.path.join(run_dir, f), out)
         r = json.load(open(os.path.join(run_dir, "results.json")))
-        events = EventAccumulator(run_dir).Reload()
+        events = load_events(run_dir)
         title = f"{r['env']} stage {r['stage']}, seed {r['seed']}"
         for tag, label, best, png in (
             ("charts/episodic_distance", "forward distance", r["demos"]["best_distance"], "learning_curve.png"),
