@@ -42,6 +42,7 @@ from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 gym.register_envs(ale_py)
 
 EVAL_SEED_OFFSET = 17  # evaluation env seeds: seed * 1000 + EVAL_SEED_OFFSET + episode, apart from training seeds
+REWARD_LOG_EVERY = 1000  # reward-learning Adam steps between its log lines and its resume checkpoints
 REWARD_PASS_BATCH = 256  # frame stacks per reward-net pass over a PPO rollout (a 29 MB float32 copy at a time)
 # (top, bottom) rows zeroed in all 4 frames (after /255), the authors' per-game masks: paper App. D masks the score
 # and the lives left in every game, and also Beam Rider's sector and enemies left, the bottom of Enduro's dashboard
@@ -599,16 +600,25 @@ def pair_accuracy(net, demos_frames, pairs, mask, device, chunk=16):
     return float(np.concatenate(correct).mean())
 
 
-def learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, device, writer):
-    """Train a reward net on args.num_pairs snippet pairs; returns it and its accuracy on the held-out val_pairs."""
+def learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, device, writer, checkpoint_path):
+    """Train a reward net on args.num_pairs snippet pairs; returns it and its accuracy on the held-out val_pairs.
+    Every REWARD_LOG_EVERY steps it checkpoints to checkpoint_path, which --resume continues from (Enduro mode's
+    whole trajectories take hours on a CPU)."""
     frames = [d.frames for d in train_demos]
     lengths = np.array([len(f) for f in frames])
     train = sample_pairs(lengths, ranked_pairs, args.num_pairs, args, enduro, np.random.default_rng([args.seed, 1]))
     net = RewardNet().to(device)
     optimizer = optim.Adam(net.parameters(), lr=args.reward_lr)
     order, rng = np.array([], np.int64), np.random.default_rng([args.seed, 3])
+    first_step = 1
+    if args.resume and os.path.exists(checkpoint_path):  # resume: the net, its optimizer and the pair order
+        checkpoint = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        net.load_state_dict(checkpoint["net"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        order, rng.bit_generator.state, first_step = checkpoint["order"], checkpoint["rng"], checkpoint["step"] + 1
+        print(f"resumed reward learning at step {first_step}")
     running_loss, running_acc, t0 = 0.0, 0.0, time.time()
-    for step in range(1, args.reward_steps + 1):
+    for step in range(first_step, args.reward_steps + 1):
         if len(order) < args.reward_batch_size:  # epochs over the pairs, reshuffled each time
             order = np.concatenate([order, rng.permutation(args.num_pairs)])
         batch, order = order[: args.reward_batch_size], order[args.reward_batch_size :]
@@ -621,8 +631,8 @@ def learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, devic
         optimizer.step()
         running_loss += loss.item()
         running_acc += ((returns_b > returns_a).long() == labels).float().mean().item()
-        if step % 1000 == 0 or step == args.reward_steps:
-            n = step % 1000 or 1000
+        if step % REWARD_LOG_EVERY == 0 or step == args.reward_steps:
+            n = step % REWARD_LOG_EVERY or REWARD_LOG_EVERY
             writer.add_scalar("losses/reward_loss", running_loss / n, step)
             writer.add_scalar("reward/train_accuracy", running_acc / n, step)
             print(
@@ -631,6 +641,14 @@ def learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, devic
                 flush=True,
             )
             running_loss, running_acc = 0.0, 0.0
+            state = {
+                "net": net.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "order": order,
+                "rng": rng.bit_generator.state,
+                "step": step,
+            }
+            save_atomic(checkpoint_path, lambda p: torch.save(state, p))  # resume: checkpoint
     val_accuracy = pair_accuracy(net, frames, val_pairs, mask, device)
     writer.add_scalar("reward/val_accuracy", val_accuracy, args.reward_steps)
     return net, val_accuracy
@@ -1132,7 +1150,8 @@ def run(args):
     if args.resume and not os.path.isdir(run_dir):
         raise UserError(f"--resume: no run folder {run_dir}; pass the --run-name of the run to continue")
     reward_path = os.path.join(run_dir, "reward_model.pt")
-    if not args.resume and os.path.exists(reward_path):
+    reward_checkpoint_path = os.path.join(run_dir, "reward_checkpoint.pt")  # resume: reward learning under way
+    if not args.resume and (os.path.exists(reward_path) or os.path.exists(reward_checkpoint_path)):
         raise UserError(f"{run_dir} already holds a run; pass --resume to continue it, or another --run-name")
 
     demos = load_demos(args.demos, args.env)
@@ -1163,8 +1182,11 @@ def run(args):
     val_pairs = sample_pairs(lengths, ranked_pairs, args.num_val_pairs, args, enduro, np.random.default_rng([args.seed, 2]))
     phase_s, phase_start = {"demos": time.time() - t0}, time.time()  # wall-clock seconds of each phase, this process
     if net is None:
-        net, val_accuracy = learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, device, writer)
+        net, val_accuracy = learn_reward(
+            train_demos, ranked_pairs, val_pairs, args, mask, enduro, device, writer, reward_checkpoint_path
+        )
         save_reward_model(reward_path, net, args.env)
+        os.remove(reward_checkpoint_path)  # resume: from here on a resumed run loads reward_model.pt
     else:
         print(f"loaded reward net from {reward_source}")
         val_accuracy = pair_accuracy(net, [d.frames for d in train_demos], val_pairs, mask, device)

@@ -38,7 +38,7 @@ ATARI_GAMES = [  # paper Table 1
 # the files in a run folder from which each script continues with --resume (bco.py has no long phase to continue)
 RESUME_FROM = {
     "trex_mujoco.py": ("checkpoint.pt", "reward_model.pt"),
-    "trex_atari.py": ("checkpoint.pt", "reward_model.pt"),
+    "trex_atari.py": ("checkpoint.pt", "reward_model.pt", "reward_checkpoint.pt"),
     "gail.py": ("checkpoint.pt",),
 }
 

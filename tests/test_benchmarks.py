@@ -85,6 +85,10 @@ def test_finished_runs_are_skipped_and_killed_ones_resume(tmp_path, monkeypatch)
     assert sweep.status(bco) == "new" and "--resume" not in sweep.command(bco)  # bco.py has no --resume
     open("runs/a/results.json", "w").close()
     assert sweep.status(trex) == "done"
+    atari = sweep.Run("c", ["trex_atari.py"])
+    os.makedirs("runs/c")
+    open("runs/c/reward_checkpoint.pt", "w").close()  # killed while learning its reward net
+    assert sweep.status(atari) == "resume" and sweep.command(atari)[-1] == "--resume"
 
 
 FAKE_RUN = """

@@ -577,3 +577,46 @@ def test_resume_continues_ppo_from_its_checkpoint(tiny_atari_demos, tmp_path):
     assert (tmp_path / "runs" / "r" / "reward_model.pt").read_bytes() == model  # reward learning not repeated
     again = run_script("trex_atari.py", *common, "--total-timesteps", "256", cwd=tmp_path)
     assert again.returncode != 0 and "already holds a run" in again.stderr
+
+
+def test_reward_learning_killed_midway_resumes_to_the_same_net(tiny_atari_demos, tmp_path, monkeypatch):
+    """A kill after step 3 of 5 (checkpoints every 2 steps, 3 pairs an epoch, so the resumed steps start a new epoch's
+    order) and a --resume give the net of an uninterrupted run, bit for bit; without --resume the folder is refused."""
+    monkeypatch.setattr(ta, "REWARD_LOG_EVERY", 2)
+    argv = ["--demos", str(tiny_atari_demos), "--num-pairs", "3", "--reward-steps", "5"]
+    args = ta.parse_args(argv)
+    demos = [d for d in ta.load_demos(args.demos, ENV) if not d.extrapolation]
+    ranked = ta.ranked_pairs_by_score(demos)
+    val = ta.sample_pairs(np.array([len(d.frames) for d in demos]), ranked, 4, args, False, np.random.default_rng(0))
+    writer = ta.SummaryWriter(str(tmp_path / "tb"))
+    learn = functools.partial(ta.learn_reward, demos, ranked, val, mask=ta.MASKS["Breakout"], enduro=False, device="cpu")
+    torch.manual_seed(1)
+    straight, straight_acc = learn(args=args, writer=writer, checkpoint_path=str(tmp_path / "a.pt"))
+
+    real_loss, calls = ta.trex_loss, []
+
+    def killed_at_step_4(*a):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real_loss(*a)
+
+    monkeypatch.setattr(ta, "trex_loss", killed_at_step_4)
+    torch.manual_seed(1)
+    with pytest.raises(KeyboardInterrupt):
+        learn(args=args, writer=writer, checkpoint_path=str(tmp_path / "b.pt"))
+    monkeypatch.setattr(ta, "trex_loss", real_loss)
+    assert torch.load(tmp_path / "b.pt", weights_only=False)["step"] == 2
+    torch.manual_seed(2)  # the resumed net's initial weights are replaced by the checkpoint's
+    resumed, resumed_acc = learn(
+        args=ta.parse_args([*argv, "--resume"]), writer=writer, checkpoint_path=str(tmp_path / "b.pt")
+    )
+    writer.close()
+    assert resumed_acc == straight_acc
+    assert all(torch.equal(x, y) for x, y in zip(straight.state_dict().values(), resumed.state_dict().values()))
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs" / "killed").mkdir(parents=True)
+    (tmp_path / "runs" / "killed" / "reward_checkpoint.pt").write_bytes(b"")
+    with pytest.raises(ta.UserError, match="already holds a run; pass --resume"):
+        ta.run(ta.parse_args(["--demos", args.demos, "--run-name", "killed"]))
