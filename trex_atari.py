@@ -565,7 +565,7 @@ class RewardNet(nn.Module):
 
 def preprocess(stacks, mask, device):
     """uint8 stacks (N, 4, 84, 84) -> float in [0, 1] with the score/lives rows zeroed (paper §5.2, App. D)."""
-    x = torch.as_tensor(stacks, device=device).float() / 255.0
+    x = torch.as_tensor(stacks, device=device).float().div_(255.0)  # in place: the same values, one pass fewer
     top, bottom = mask
     x[:, :, :top] = 0.0
     if bottom:
@@ -607,7 +607,7 @@ def learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, devic
     frames = [d.frames for d in train_demos]
     lengths = np.array([len(f) for f in frames])
     train = sample_pairs(lengths, ranked_pairs, args.num_pairs, args, enduro, np.random.default_rng([args.seed, 1]))
-    net = RewardNet().to(device)
+    net = RewardNet().to(device, memory_format=torch.channels_last)  # CPU convs ~1.6x faster in channels_last
     optimizer = optim.Adam(net.parameters(), lr=args.reward_lr)
     order, rng = np.array([], np.int64), np.random.default_rng([args.seed, 3])
     first_step = 1
@@ -649,6 +649,7 @@ def learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, devic
                 "step": step,
             }
             save_atomic(checkpoint_path, lambda p: torch.save(state, p))  # resume: checkpoint
+    net = net.to(memory_format=torch.contiguous_format)  # as a reloaded reward_model.pt: the same r_hat to the bit
     val_accuracy = pair_accuracy(net, frames, val_pairs, mask, device)
     writer.add_scalar("reward/val_accuracy", val_accuracy, args.reward_steps)
     return net, val_accuracy
