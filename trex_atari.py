@@ -607,7 +607,7 @@ def learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, devic
     frames = [d.frames for d in train_demos]
     lengths = np.array([len(f) for f in frames])
     train = sample_pairs(lengths, ranked_pairs, args.num_pairs, args, enduro, np.random.default_rng([args.seed, 1]))
-    net = RewardNet().to(device, memory_format=torch.channels_last)  # CPU convs ~1.6x faster in channels_last
+    net = RewardNet().to(device, memory_format=torch.channels_last)  # channels_last: faster convs on a CPU
     optimizer = optim.Adam(net.parameters(), lr=args.reward_lr)
     order, rng = np.array([], np.int64), np.random.default_rng([args.seed, 3])
     first_step = 1
