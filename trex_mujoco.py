@@ -1,7 +1,7 @@
 """T-REX on MuJoCo (Brown, Goo, Nagarajan, Niekum, ICML 2019, §4 and §5.1).
 
-Ranked suboptimal demos -> random snippet pairs -> an ensemble of reward nets trained with the
-Bradley-Terry loss (eq. 3) -> PPO on the learned reward -> the policy's forward distance.
+Ranked suboptimal demos -> random snippet pairs -> an ensemble of reward nets trained with the Bradley-Terry loss
+(eq. 3) -> PPO on the learned reward -> the policy's forward distance.
 
     python trex_mujoco.py --env HalfCheetah-v5 --stage 1
 
@@ -10,7 +10,6 @@ docs/paper_vs_code.md lists every place where the two differ and which one this 
 """
 
 import json
-import math
 import os
 import random
 import sys
@@ -19,37 +18,22 @@ from dataclasses import dataclass
 from typing import Annotated, Literal, Optional
 
 import gymnasium as gym
-import matplotlib
+import matplotlib.pyplot as plt
 import mujoco
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
 from gymnasium.envs.mujoco import MujocoEnv
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-import torch.nn as nn  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
-import torch.optim as optim  # noqa: E402
-import tyro  # noqa: E402
-from torch.utils.tensorboard import SummaryWriter  # noqa: E402
+from torch.utils.tensorboard import SummaryWriter
 
 # Env options that differ from Gymnasium's defaults, the same as gen_demos_ppo.py's: Ant-v5 without the
 # 78 contact-force values (27-d observation). A demo file records the options it was made with.
 ENV_KWARGS = {"Ant-v5": {"include_cfrc_ext_in_observation": False}}
 # Paper §5.1: each stage is the worst N trajectories by true return.
 STAGES = {"HalfCheetah-v5": (9, 12, 24), "Hopper-v5": (9, 12, 18), "Ant-v5": (12, 40)}
-DEMO_KEYS = (
-    "obs",
-    "actions",
-    "rewards",
-    "x_position",
-    "traj_ptr",
-    "episode_ptr",
-    "traj_checkpoint",
-    "traj_return",
-    "traj_distance",
-    "meta",
-)
 # evaluation env seeds: seed * 1000 + EVAL_SEED_OFFSET + episode, apart from training seeds
 EVAL_SEED_OFFSET = 17
 REPO_DIR = os.path.dirname(os.path.abspath(__file__))
@@ -62,7 +46,7 @@ class Args:
     stage: int = 1
     """paper stage: the worst N demos by true return (HalfCheetah 9/12/24, Hopper 9/12/18, Ant 12/40)"""
     num_demos: Optional[int] = None
-    """use the worst N demos instead of a stage (None: off, use --stage)"""
+    """use the worst N demos instead of a stage (None: use --stage)"""
     demos: str = os.path.join(REPO_DIR, "demos", "HalfCheetah-v5.npz")
     """demo file from gen_demos_ppo.py (default: the shipped demos/<env>.npz)"""
     ranking: Literal["gt", "time", "noisy"] = "gt"
@@ -78,10 +62,9 @@ class Args:
     num_pairs: int = 8000
     """training snippet pairs per ensemble member (the authors' code: 10,000 split 80/20; paper §5.1: 5,000)"""
     num_val_pairs: int = 2000
-    """held-out validation pairs per ensemble member"""
+    """held-out validation snippet pairs"""
     snippet_mode: Literal["window", "episode"] = "episode"
-    """episode: a window inside one random episode, the whole episode when it is shorter (the authors' code);
-    window: snippets of --snippet-len steps anywhere in a demo, its episodes back to back (paper §5.1)"""
+    """episode: a window inside one random episode, or the whole shorter episode (the authors' code); window: anywhere"""
     snippet_len: int = 40
     """steps per snippet, at most (the authors' code 40; paper §5.1: 50)"""
     reward_steps: int = 10000
@@ -95,20 +78,13 @@ class Args:
     reward_only: bool = False
     """stop after reward learning and its evaluation"""
     reward_model: Optional[str] = None
-    """reuse a saved reward ensemble (a run's reward_model.pt) and skip reward learning (None: learn one)"""
+    """reuse a saved reward ensemble (a run's reward_model.pt) instead of learning one (None: learn one)"""
 
     # the RL reward (paper §5.1)
-    rl_reward: Literal["authors", "running_std", "demo_std"] = "authors"
-    """authors: the released code's reward, which produced the paper's numbers: each member divided by the running
-    std of its RL-time outputs and clipped to +-10, but only the last member / K returned; running_std: the same
-    normalisation with the real mean over members (paper §5.1: "the average of the ensemble"); demo_std:
-    mean_k r_k/std_k with std_k over the demo states, fixed after reward learning"""
+    rl_reward: Literal["authors", "running_std"] = "authors"
+    """members over their running std, clipped to +-10, then the released code's last member / K, or their mean"""
     ctrl_cost: float = 0.1
-    """control penalty weight c in r - c*sum(a^2) (the authors' code: 0.1 in every env; the Gym weights: HalfCheetah
-    0.1, Hopper 0.001, Ant 0.5)"""
-    ctrl_action: Literal["raw", "applied"] = "raw"
-    """action the control penalty sees: the raw Gaussian sample, exploration noise included (the authors' code), or
-    the clipped action the env applied (Gym's)"""
+    """control penalty weight c in r_hat - c*sum(a^2) (the authors' code: 0.1 in every env)"""
 
     # PPO on the learned reward (paper §5.1: Baselines defaults, equal to CleanRL ppo_continuous_action's)
     total_timesteps: int = 1_000_000
@@ -146,49 +122,12 @@ class Args:
     """PPO iterations between resume checkpoints"""
     resume: bool = False
     """continue the run in runs/<run_name> from its last checkpoint"""
-    capture_video: bool = False
-    """save a GIF of the first evaluation episode to runs/<run_name>/videos/"""
 
 
-def env_from_argv(argv, default):
-    """The --env (or --env-id) value on the command line, read before tyro parses the rest."""
-    for i, arg in enumerate(argv):
-        if arg in ("--env", "--env-id") and i + 1 < len(argv):
-            return argv[i + 1]
-        if arg.startswith(("--env=", "--env-id=")):
-            return arg.split("=", 1)[1]
-    return default
-
-
-def env_defaults(env_id):
-    """The defaults that depend on the env, so that --help shows the values a run uses."""
-    return {"demos": os.path.join(REPO_DIR, "demos", f"{env_id}.npz")}
-
-
-class UserError(Exception):
-    """Bad input: reported as one line, exit status 1."""
-
-
-def save_atomic(path, save_fn):
-    """Write through a temp name so that a killed run never leaves a half-written file."""
-    tmp = path + ".tmp"
-    save_fn(tmp)
-    os.replace(tmp, path)
-
-
-def silence_settotalmass_warning():
-    """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
-    warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
-    mujoco.set_mju_user_warning(
-        lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr)
-    )
-
-
-def make_env(env_id, render_mode=None):
-    # no ClipAction wrapper: the script clips actions itself, so that the control penalty and the demo files see the
-    # action the env applied
+def make_env(env_id):
+    # no ClipAction wrapper: the script clips actions itself, so that the demo files see the action the env applied
     def thunk():
-        return gym.make(env_id, render_mode=render_mode, **ENV_KWARGS.get(env_id, {}))
+        return gym.make(env_id, **ENV_KWARGS.get(env_id, {}))
 
     return thunk
 
@@ -205,59 +144,8 @@ class Demo:
     checkpoint: int  # PPO update that produced it
 
 
-def load_demos(path, env_id):
-    """Read a gen_demos_ppo.py file; list of Demo sorted worst -> best by true return."""
-    if not os.path.exists(path):
-        raise UserError(f"demo file '{path}' not found; make one with: python gen_demos_ppo.py --env {env_id}")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            missing = [k for k in DEMO_KEYS if k not in f.files]
-            if missing:
-                raise UserError(
-                    f"'{path}' is not a demo file (missing {', '.join(missing)}); "
-                    f"make one with: python gen_demos_ppo.py --env {env_id}"
-                )
-            data = {
-                k: f[k] for k in ("obs", "traj_ptr", "episode_ptr", "traj_checkpoint", "traj_return", "traj_distance", "meta")
-            }
-        meta = json.loads(str(data["meta"]))
-    except UserError:
-        raise
-    except Exception as e:
-        raise UserError(
-            f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a "
-            f"demo file; regenerate it with: python gen_demos_ppo.py --env {env_id}"
-        ) from None
-    if meta.get("env_id") != env_id:
-        raise UserError(
-            f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
-            f"{meta.get('env_id')} or a demo file for {env_id}"
-        )
-    if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
-        raise UserError(
-            f"demo file '{path}' was made with env options {meta.get('env_kwargs', {})}, this script "
-            f"uses {ENV_KWARGS.get(env_id, {})}; regenerate it with: python gen_demos_ppo.py --env {env_id}"
-        )
-    traj_ptr, episode_ptr = data["traj_ptr"], data["episode_ptr"]
-    demos = []
-    for i in range(len(traj_ptr) - 1):
-        start, end = traj_ptr[i], traj_ptr[i + 1]
-        episode_starts = episode_ptr[(episode_ptr >= start) & (episode_ptr <= end)]
-        demos.append(
-            Demo(
-                obs=data["obs"][start:end],
-                episode_lengths=np.diff(episode_starts),
-                true_return=float(data["traj_return"][i]),
-                distance=float(data["traj_distance"][i]),
-                checkpoint=int(data["traj_checkpoint"][i]),
-            )
-        )
-    return sorted(demos, key=lambda d: d.true_return)
-
-
 def rank_demos(demos, ranking, noise_swaps, rng):
-    """Order the training demos worst -> best as the demonstrator would rank them.
-    Returns the permutation (indices into `demos`, which is sorted by true return)."""
+    """The order, worst -> best, in which the demonstrator ranks `demos` (which are sorted by true return)."""
     if ranking == "time":
         return sorted(range(len(demos)), key=lambda i: demos[i].checkpoint)
     order = list(range(len(demos)))
@@ -374,81 +262,45 @@ def pair_accuracy(ensemble, obs_flat, pairs, snippet_len):
     return ((ret_b > ret_a).long() == torch.as_tensor(label)).float().mean(-1).numpy()
 
 
-def learn_reward(train_demos, ranks, obs_dim, args, writer):
+def learn_reward(demos, ranks, writer, seed, ensemble_size, num_pairs, num_val_pairs, snippet_len, snippet_mode, steps,
+                 batch_size, lr, l2):  # fmt: skip
     """Reward inference (paper §4, §5.1): each member on its own random pairs and minibatches, Adam, L2 on the weights
-    (the authors' code); all members in one stacked model. Returns the ensemble with its normalisation constants and
-    the members' validation accuracies."""
-    obs_flat, lengths, offsets, episodes = flatten_demos(train_demos)
-    K = args.ensemble_size
-    ensemble = RewardEnsemble(obs_dim, K, args.seed)
+    (the authors' code); all members in one stacked model. Returns the ensemble, with the std of each member over the
+    demo states, and the members' validation accuracies."""
+    obs_flat, lengths, offsets, episodes = flatten_demos(demos)
+    ensemble = RewardEnsemble(obs_flat.shape[1], ensemble_size, seed)
     train_pairs, val_pairs = [], []
-    for k in range(K):
-        pair_rng = np.random.default_rng([args.seed, k])
-        sample = (lengths, offsets, episodes, ranks)
-        train_pairs.append(sample_pairs(*sample, args.num_pairs, args.snippet_len, args.snippet_mode, pair_rng))
-        val_pairs.append(sample_pairs(*sample, args.num_val_pairs, args.snippet_len, args.snippet_mode, pair_rng))
-    train_pairs = [np.stack(field) for field in zip(*train_pairs)]  # each (K, num_pairs)
+    for k in range(ensemble_size):
+        pair_rng = np.random.default_rng([seed, k])
+        for pairs, n in ((train_pairs, num_pairs), (val_pairs, num_val_pairs)):
+            pairs.append(sample_pairs(lengths, offsets, episodes, ranks, n, snippet_len, snippet_mode, pair_rng))
+    start_a, len_a, start_b, len_b, label = [np.stack(field) for field in zip(*train_pairs)]  # each (K, num_pairs)
     val_pairs = [np.stack(field) for field in zip(*val_pairs)]
-    start_a, len_a, start_b, len_b, label = train_pairs
-    minibatch_rngs = [np.random.default_rng([args.seed, k, 1]) for k in range(K)]
-    optimizer = optim.Adam(ensemble.parameters(), lr=args.reward_lr)
-    rows = np.arange(K)[:, None]
-    for step in range(1, args.reward_steps + 1):
-        mb = np.stack([rng.integers(args.num_pairs, size=args.reward_batch_size) for rng in minibatch_rngs])
+    minibatch_rngs = [np.random.default_rng([seed, k, 1]) for k in range(ensemble_size)]
+    optimizer = optim.Adam(ensemble.parameters(), lr=lr)
+    rows = np.arange(ensemble_size)[:, None]
+    for step in range(1, steps + 1):
+        mb = np.stack([rng.integers(num_pairs, size=batch_size) for rng in minibatch_rngs])
         starts = np.concatenate([start_a[rows, mb], start_b[rows, mb]], 1)
         snippet_lens = np.concatenate([len_a[rows, mb], len_b[rows, mb]], 1)
-        ret_a, ret_b = snippet_returns(ensemble, obs_flat, starts, snippet_lens, args.snippet_len).chunk(2, 1)
-        member_loss = torch.stack([trex_loss(ret_a[k], ret_b[k], torch.as_tensor(label[k, mb[k]])) for k in range(K)])
-        member_loss = member_loss + args.reward_l2 * ensemble.l2()
+        ret_a, ret_b = snippet_returns(ensemble, obs_flat, starts, snippet_lens, snippet_len).chunk(2, 1)
+        labels = [torch.as_tensor(label[k, mb[k]]) for k in range(ensemble_size)]
+        member_loss = torch.stack([trex_loss(ret_a[k], ret_b[k], labels[k]) for k in range(ensemble_size)])
+        member_loss = member_loss + l2 * ensemble.l2()
         optimizer.zero_grad()
         member_loss.sum().backward()  # the members share no parameter: each gets the gradient of its own loss
         optimizer.step()
-        if step % 500 == 0 or step == args.reward_steps:
-            val_acc = pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len)
-            for k in range(K):
+        if step % 500 == 0 or step == steps:
+            val_acc = pair_accuracy(ensemble, obs_flat, val_pairs, snippet_len)
+            for k in range(ensemble_size):
                 writer.add_scalar(f"reward/loss_member{k}", member_loss[k].item(), step)
                 writer.add_scalar(f"reward/val_accuracy_member{k}", val_acc[k], step)
-            print(
-                f"\rreward nets step {step:6d}/{args.reward_steps} loss {member_loss.mean().item():.4f} "
-                f"val acc {val_acc.mean():.3f}",
-                end="",
-                flush=True,
-            )
+            mean_loss = member_loss.mean().item()
+            print(f"\rreward nets step {step:6d}/{steps} loss {mean_loss:.4f} val acc {val_acc.mean():.3f}", end="")
     print()
     with torch.inference_mode():
         ensemble.member_std.copy_(ensemble(obs_flat).std(1))
-    return ensemble, pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
-
-
-def save_reward_model(path, ensemble, env_id, obs_dim):
-    save_atomic(
-        path,
-        lambda p: torch.save(
-            {
-                "env": env_id,
-                "obs_dim": obs_dim,
-                "ensemble_size": len(ensemble.member_std),
-                "state_dict": ensemble.state_dict(),
-            },
-            p,
-        ),
-    )
-
-
-def load_reward_model(path, env_id, obs_dim):
-    if not os.path.exists(path):
-        raise UserError(f"reward model '{path}' not found; train one with: python trex_mujoco.py --env {env_id} --reward-only")
-    try:
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-        ensemble = RewardEnsemble(saved["obs_dim"], saved["ensemble_size"])
-        ensemble.load_state_dict(saved["state_dict"])
-    except Exception as e:
-        raise UserError(
-            f"cannot read reward model '{path}' ({type(e).__name__}); it is corrupt or not a trex_mujoco.py reward_model.pt"
-        ) from None
-    if saved["env"] != env_id or saved["obs_dim"] != obs_dim:
-        raise UserError(f"reward model '{path}' was learned for {saved['env']}, not {env_id}")
-    return ensemble
+    return ensemble, pair_accuracy(ensemble, obs_flat, val_pairs, snippet_len).tolist()
 
 
 # ---- Reward evaluation (paper §5.1 "Reward Extrapolation", Fig. 3) ----
@@ -474,79 +326,45 @@ def normalised_reward(ensemble, obs):
         return (ensemble(torch.as_tensor(obs, dtype=torch.float32)) / ensemble.member_std[:, None]).mean(0).numpy()
 
 
-def random_policy_states(env_id, steps, seed):
-    """States reached by a uniform-random policy: where PPO starts, and where the sign of r_hat decides whether living
-    pays on an env that ends an episode when the robot falls."""
-    env = make_env(env_id)()
-    env.action_space.seed(seed)
-    states, (obs, _) = [], env.reset(seed=seed)
-    while len(states) < steps:
-        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        states.append(obs)
-        if terminated or truncated:
-            obs, _ = env.reset()
-    env.close()
-    return np.asarray(states, np.float32)
-
-
-def evaluate_reward(ensemble, demos, num_train, val_accuracies, run_dir, writer, env_id, train_label, seed):
-    """Predicted vs true return over every trajectory in the demo file; the first num_train are the
-    training demos (the worst N), the rest are held out (all better than the best training demo). Also the mean
-    reward per state on the demos and on random-policy states: the constant in r_hat that PPO sees."""
+def evaluate_reward(ensemble, demos, num_train, val_accuracies, run_dir, writer, env_id, train_label):
+    """Predicted vs true return over every trajectory in the demo file: the first num_train are the training demos (the
+    worst N), the rest are held out (all better than the best training demo); and Fig. 3's plot of them."""
     true = np.array([d.true_return for d in demos])
     per_state = [normalised_reward(ensemble, d.obs) for d in demos]
     pred = np.array([r.sum() / len(d.episode_lengths) for r, d in zip(per_state, demos)])  # per episode, as true_return
-    heldout = slice(num_train, None)
-    rho_heldout = spearman(true[heldout], pred[heldout]) if len(demos) - num_train > 1 else None
+    held = slice(num_train, None)
+    has_heldout = len(demos) - num_train > 1
     metrics = {
         "val_accuracy": float(np.mean(val_accuracies)),
         "val_accuracy_members": [float(a) for a in val_accuracies],
         "pearson_all": pearson(true, pred),
         "spearman_all": spearman(true, pred),
-        "pearson_heldout": pearson(true[heldout], pred[heldout]) if len(demos) - num_train > 1 else None,
-        "spearman_heldout": rho_heldout,
-        "mean_reward_per_state_random": float(normalised_reward(ensemble, random_policy_states(env_id, 2000, seed)).mean()),
-        "mean_reward_per_state_worst_demo": float(per_state[0].mean()),
-        "mean_reward_per_state_best_demo": float(per_state[num_train - 1].mean()),
-        "trajectories": [
-            {
-                "checkpoint": d.checkpoint,
-                "true_return": d.true_return,
-                "predicted_return": float(p),
-                "mean_reward_per_state": float(r.mean()),
-                "distance": d.distance,
-                "demo": i < num_train,
-            }
-            for i, (d, p, r) in enumerate(zip(demos, pred, per_state))
-        ],
+        "pearson_heldout": pearson(true[held], pred[held]) if has_heldout else None,
+        "spearman_heldout": spearman(true[held], pred[held]) if has_heldout else None,
     }
+    for key, value in metrics.items():
+        if isinstance(value, float):
+            writer.add_scalar(f"reward/{key}", value, 0)
+    metrics["trajectories"] = [
+        {"checkpoint": d.checkpoint, "true_return": d.true_return, "predicted_return": float(p),
+         "mean_reward_per_state": float(r.mean()), "distance": d.distance, "demo": i < num_train}
+        for i, (d, p, r) in enumerate(zip(demos, pred, per_state))
+    ]  # fmt: skip
     # Fig. 3: predictions rescaled to the true returns' range
     scaled = (pred - pred.min()) / (pred.max() - pred.min() + 1e-12) * (true.max() - true.min()) + true.min()
     fig, ax = plt.subplots(figsize=(5, 4.5))
     ax.plot([true.min(), true.max()], [true.min(), true.max()], "k--", lw=1, label="perfect")
-    ax.scatter(true[heldout], scaled[heldout], c="tab:blue", s=22, label="held out (better)")
+    ax.scatter(true[held], scaled[held], c="tab:blue", s=22, label="held out (better)")
     ax.scatter(true[:num_train], scaled[:num_train], c="tab:red", s=22, label=f"demos ({train_label})")
     ax.set_xlabel("ground-truth return")
     ax.set_ylabel("predicted return (rescaled)")
-    heldout_text = "n/a" if rho_heldout is None else f"{rho_heldout:.2f}"
+    heldout_text = f"{metrics['spearman_heldout']:.2f}" if has_heldout else "n/a"
     ax.set_title(f"{env_id}: Spearman {metrics['spearman_all']:.2f}, held out {heldout_text}")
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     save_atomic(os.path.join(run_dir, "extrapolation.png"), lambda p: fig.savefig(p, dpi=110, format="png"))
     writer.add_figure("reward/extrapolation", fig)
     plt.close(fig)
-    for key in (
-        "val_accuracy",
-        "pearson_all",
-        "spearman_all",
-        "pearson_heldout",
-        "spearman_heldout",
-        "mean_reward_per_state_random",
-        "mean_reward_per_state_worst_demo",
-        "mean_reward_per_state_best_demo",
-    ):
-        if metrics[key] is not None:
-            writer.add_scalar(f"reward/{key}", metrics[key], 0)
     return metrics
 
 
@@ -618,73 +436,87 @@ class Agent(nn.Module):
             action = probs.sample()
         return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
 
-    def sample_action_and_value(self, x):
-        """get_action_and_value(x) for the rollout, without torch.distributions: the same draw, log-prob and value."""
-        action_mean = self.actor_mean(x)
-        action_std = torch.exp(self.actor_logstd.expand_as(action_mean))
-        action = torch.normal(action_mean, action_std)
-        log_prob = -((action - action_mean) ** 2) / (2 * action_std**2) - action_std.log() - math.log(math.sqrt(2 * math.pi))
-        return action, log_prob.sum(1), self.critic(x)
-
 
 class LearnedReward:
-    """The reward PPO optimises (paper §5.1): the ensemble's members combined as --rl-reward says, minus the control
-    penalty c * sum(a^2). Scores a whole rollout in one batched pass; the running statistics of --rl-reward
-    running_std/authors are still updated in step order, one step of all envs at a time, as the authors' wrapper did."""
+    """The reward PPO optimises (paper §5.1): each member's r_k(s_{t+1}) over the running std of its RL-time outputs,
+    clipped to +-10, combined as --rl-reward says, minus the control penalty c * sum(a^2) of the raw action. Scores a
+    whole rollout in one pass; the running statistics still move in step order, as the authors' wrapper did."""
 
     def __init__(self, ensemble, rl_reward, ctrl_cost):
         self.ensemble, self.rl_reward, self.ctrl_cost = ensemble, rl_reward, ctrl_cost
         self.member_rms = RunningMeanStd((len(ensemble.member_std),))
 
-    def __call__(self, next_obs, ctrl_actions):
-        """next_obs (T, N, obs_dim) raw s_{t+1}, ctrl_actions (T, N, act_dim) -> rewards (T, N)."""
+    def __call__(self, next_obs, actions):
+        """next_obs (T, N, obs_dim) raw s_{t+1}, actions (T, N, act_dim) -> rewards (T, N)."""
         with torch.inference_mode():
             member_r = self.ensemble(torch.as_tensor(next_obs, dtype=torch.float32).reshape(-1, next_obs.shape[-1]))
         member_r = member_r.T.reshape(*next_obs.shape[:2], -1).double().numpy()  # (T, N, K)
-        if self.rl_reward == "demo_std":
-            r = (member_r / self.ensemble.member_std.double().numpy()).mean(-1)
-        else:
-            normalised = np.empty_like(member_r)
-            for t in range(len(member_r)):
-                self.member_rms.update(member_r[t])
-                normalised[t] = np.clip(member_r[t] / np.sqrt(self.member_rms.var + 1e-8), -10.0, 10.0)
-            # the released code summed the members but returned only the last one / K
-            r = normalised.mean(-1) if self.rl_reward == "running_std" else normalised[..., -1] / member_r.shape[-1]
-        return r - self.ctrl_cost * np.square(ctrl_actions).sum(-1)
+        normalised = np.empty_like(member_r)
+        for t in range(len(member_r)):
+            self.member_rms.update(member_r[t])
+            normalised[t] = np.clip(member_r[t] / np.sqrt(self.member_rms.var + 1e-8), -10.0, 10.0)
+        # the released code summed the members but returned only the last one / K
+        r = normalised.mean(-1) if self.rl_reward == "running_std" else normalised[..., -1] / member_r.shape[-1]
+        return r - self.ctrl_cost * np.square(actions).sum(-1)
+
+
+def scale_rewards(rewards, dones, return_rms, discounted_return, gamma):
+    """Baselines' VecNormalize return scaling, in step order: each reward over the running std of the discounted return,
+    clipped to +-10; discounted_return (N,) carries over from one rollout to the next."""
+    scaled = np.empty_like(rewards)
+    for t in range(len(rewards)):
+        discounted_return[:] = discounted_return * gamma + rewards[t]
+        return_rms.update(discounted_return)
+        scaled[t] = np.clip(rewards[t] / np.sqrt(return_rms.var + 1e-8), -10, 10)
+        discounted_return[dones[t]] = 0.0
+    return scaled
+
+
+def truncation_bootstrap(agent, obs_rms, final_obs, truncated):
+    """V(s_T) of each env whose episode the time limit cut (0 elsewhere): the value that --bootstrap-truncated adds."""
+    values = np.zeros(len(final_obs))
+    for i in np.flatnonzero(truncated):
+        with torch.inference_mode():
+            values[i] = agent.get_value(torch.as_tensor(obs_rms.normalize(final_obs[i][None]), dtype=torch.float32)).item()
+    return values
+
+
+def log_episodes(writer, episode_sums, true_rewards, learned, final_x, dones, last_step):
+    """Adds each step's true and learned reward to episode_sums (3, N: true return, learned return, length) and logs each
+    episode that ends, at the step where it ends; returns (true return, learned return, distance) of those episodes."""
+    finished, num_envs, first_step = [], dones.shape[1], last_step - dones.size
+    for t in range(len(dones)):
+        episode_sums += (true_rewards[t], learned[t], np.ones(num_envs))
+        for i in np.flatnonzero(dones[t]):
+            true_return, learned_return, length = episode_sums[:, i]
+            for tag, value in [("episodic_return", true_return), ("learned_episodic_return", learned_return),
+                               ("episodic_length", length), ("episodic_distance", final_x[t, i])]:  # fmt: skip
+                writer.add_scalar(f"charts/{tag}", value, first_step + (t + 1) * num_envs)
+            finished.append((true_return, learned_return, final_x[t, i]))
+            episode_sums[:, i] = 0.0
+    return finished
 
 
 def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
-    # T-REX: PPO's own seed, whether the reward was learned or loaded (--reward-model), so PPO seeds reuse one reward
+    """CleanRL's PPO loop on the learned reward; VecNormalize (Baselines) by hand, so that r_hat sees raw observations."""
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    torch.set_num_threads(1)  # small MLPs: one thread is fastest
-    envs = gym.vector.SyncVectorEnv(
-        [make_env(args.env) for _ in range(args.num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
-    )
-    act_low, act_high = envs.single_action_space.low, envs.single_action_space.high
+    torch.set_num_threads(1)  # speed: small MLPs run fastest on one thread
+    autoreset = gym.vector.AutoresetMode.SAME_STEP  # Baselines: s_{t+1} of a last step is final_obs, reset in the step
+    envs = gym.vector.SyncVectorEnv([make_env(args.env) for _ in range(args.num_envs)], autoreset_mode=autoreset)
+    low, high = envs.single_action_space.low, envs.single_action_space.high
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
     num_iterations = args.total_timesteps // batch_size
     agent = Agent(obs_dim, act_dim)
-    # foreach: one call for all tensors, the same numbers as the per-tensor default, less Python per step
-    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)
-    # obs and return normalisation by hand (VecNormalize), so that r_hat sees the raw observation
-    obs_rms, return_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())
+    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)  # speed: one call
+    obs_rms, return_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())  # Baselines: VecNormalize
     learned_reward = LearnedReward(ensemble, args.rl_reward, args.ctrl_cost)  # T-REX
-    first_iteration, global_step = 1, 0
+    state = {"agent": agent, "optimizer": optimizer, "obs_rms": obs_rms, "return_rms": return_rms}  # resume:
+    state["member_rms"] = learned_reward.member_rms
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
-    if args.resume and os.path.exists(ckpt_path):
-        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        agent.load_state_dict(ckpt["agent"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        obs_rms.load_state_dict(ckpt["obs_rms"])
-        return_rms.load_state_dict(ckpt["return_rms"])
-        learned_reward.member_rms.load_state_dict(ckpt["member_rms"])
-        first_iteration, global_step = ckpt["iteration"] + 1, ckpt["global_step"]
-        torch.set_rng_state(ckpt["torch_rng"])
-        np.random.set_state(ckpt["numpy_rng"])
-        print(f"resumed PPO at iteration {first_iteration} (step {global_step:,})")
+    first_iteration, global_step = load_checkpoint(ckpt_path, state)
 
     obs = torch.zeros((args.num_steps, args.num_envs, obs_dim))
     actions = torch.zeros((args.num_steps, args.num_envs, act_dim))
@@ -692,85 +524,55 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
     rewards = torch.zeros((args.num_steps, args.num_envs))
     dones = torch.zeros((args.num_steps, args.num_envs))
     values = torch.zeros((args.num_steps, args.num_envs))
-    # T-REX: what r_hat needs, kept for one batched pass after the rollout
-    reached_obs = np.zeros((args.num_steps, args.num_envs, obs_dim), np.float32)
-    ctrl_actions = np.zeros((args.num_steps, args.num_envs, act_dim), np.float32)
-    true_rewards = np.zeros((args.num_steps, args.num_envs))
-    step_dones = np.zeros((args.num_steps, args.num_envs), bool)
-    truncation_values = np.zeros((args.num_steps, args.num_envs))
-    final_x = np.zeros((args.num_steps, args.num_envs))
+    reached_obs = np.zeros((args.num_steps, args.num_envs, obs_dim), np.float32)  # T-REX: r_hat(s_{t+1}) after the rollout
+    raw_actions = np.zeros((args.num_steps, args.num_envs, act_dim), np.float32)  # T-REX: for the control penalty
+    true_rewards, final_x = np.zeros((args.num_steps, args.num_envs)), np.zeros((args.num_steps, args.num_envs))  # log:
+    truncation_values = np.zeros((args.num_steps, args.num_envs))  # Baselines: --bootstrap-truncated
 
-    # a resumed run starts fresh episodes: MuJoCo env state is not checkpointed
-    raw_obs, _ = envs.reset(seed=args.seed + first_iteration)
+    raw_obs, _ = envs.reset(seed=args.seed + first_iteration)  # resume: a resumed run starts fresh episodes
     if first_iteration == 1:
-        obs_rms.update(raw_obs)
-    next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), dtype=torch.float32)
+        obs_rms.update(raw_obs)  # Baselines
+    next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), dtype=torch.float32)  # Baselines
     next_done = torch.zeros(args.num_envs)
-    discounted_return = np.zeros(args.num_envs)
-    true_ep_return, learned_ep_return = np.zeros(args.num_envs), np.zeros(args.num_envs)
-    ep_length = np.zeros(args.num_envs, np.int64)
-    recent_true, recent_learned, recent_distance = [], [], []
+    discounted_return = np.zeros(args.num_envs)  # Baselines
+    episode_sums = np.zeros((3, args.num_envs))  # log: true return, learned return and length of each env's episode
     start_time = time.time()
 
     for iteration in range(first_iteration, num_iterations + 1):
         frac = 1.0 - (iteration - 1.0) / num_iterations
         lrnow = frac * args.learning_rate
         optimizer.param_groups[0]["lr"] = lrnow
-        iteration_start_step = global_step
 
         for step in range(0, args.num_steps):
             global_step += args.num_envs
             obs[step] = next_obs
             dones[step] = next_done
 
-            with torch.inference_mode():
-                action, logprob, value = agent.sample_action_and_value(next_obs)
+            with torch.no_grad():
+                action, logprob, _, value = agent.get_action_and_value(next_obs)
                 values[step] = value.flatten()
             actions[step] = action
             logprobs[step] = logprob
 
-            raw_action = action.numpy()
-            applied_action = np.clip(raw_action, act_low, act_high)
-            raw_obs, true_rewards[step], terminations, truncations, infos = envs.step(applied_action)
+            raw_actions[step] = action.numpy()  # T-REX: the control penalty sees the raw action (the authors' code)
+            raw_obs, true_rewards[step], terminations, truncations, infos = envs.step(np.clip(action.numpy(), low, high))
             done = terminations | truncations
-            # T-REX: r(s_{t+1}) needs the observation the step reached; on a reset step that is final_obs
-            reached_obs[step] = raw_obs
+            reached_obs[step] = raw_obs  # T-REX: r_hat(s_{t+1}); on a reset step s_{t+1} is final_obs
             for i in np.flatnonzero(done):
-                reached_obs[step, i] = infos["final_obs"][i]
-                final_x[step, i] = infos["final_info"]["x_position"][i]
-            ctrl_actions[step] = raw_action if args.ctrl_action == "raw" else applied_action
-            step_dones[step] = done
-            if args.bootstrap_truncated:
-                for i in np.flatnonzero(truncations & ~terminations):
-                    final = torch.as_tensor(obs_rms.normalize(reached_obs[step, i][None]), dtype=torch.float32)
-                    with torch.inference_mode():
-                        truncation_values[step, i] = args.gamma * agent.get_value(final).item()
-            obs_rms.update(raw_obs)
-            next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), dtype=torch.float32)
+                reached_obs[step, i] = infos["final_obs"][i]  # T-REX
+                final_x[step, i] = infos["final_info"]["x_position"][i]  # log:
+            if args.bootstrap_truncated:  # Baselines: off, as in Baselines
+                truncation_values[step] = truncation_bootstrap(agent, obs_rms, reached_obs[step], truncations & ~terminations)
+            obs_rms.update(raw_obs)  # Baselines
+            next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), dtype=torch.float32)  # Baselines
             next_done = torch.as_tensor(done, dtype=torch.float32)
 
-        # T-REX: the learned reward of the whole rollout in one pass, then VecNormalize's return scaling in step order
-        learned = learned_reward(reached_obs, ctrl_actions)
-        for step in range(args.num_steps):
-            discounted_return = discounted_return * args.gamma + learned[step]
-            return_rms.update(discounted_return)
-            norm_reward = np.clip(learned[step] / np.sqrt(return_rms.var + 1e-8), -10, 10) + truncation_values[step]
-            rewards[step] = torch.as_tensor(norm_reward, dtype=torch.float32)
-            discounted_return[step_dones[step]] = 0.0
-            true_ep_return += true_rewards[step]
-            learned_ep_return += learned[step]
-            ep_length += 1
-            for i in np.flatnonzero(step_dones[step]):
-                episode_step = iteration_start_step + (step + 1) * args.num_envs
-                writer.add_scalar("charts/episodic_return", true_ep_return[i], episode_step)
-                writer.add_scalar("charts/learned_episodic_return", learned_ep_return[i], episode_step)  # T-REX
-                writer.add_scalar("charts/episodic_distance", final_x[step, i], episode_step)
-                writer.add_scalar("charts/episodic_length", ep_length[i], episode_step)
-                recent_true.append(true_ep_return[i])
-                recent_learned.append(learned_ep_return[i])
-                recent_distance.append(final_x[step, i])
-                true_ep_return[i], learned_ep_return[i], ep_length[i] = 0.0, 0.0, 0
-        truncation_values[:] = 0.0
+        learned = learned_reward(reached_obs, raw_actions)  # T-REX: the learned reward of the whole rollout in one pass
+        step_dones = torch.cat([dones[1:], next_done[None]]).bool().numpy()  # Baselines: the return scaling restarts
+        scaled = scale_rewards(learned, step_dones, return_rms, discounted_return, args.gamma)  # Baselines: VecNormalize
+        rewards[:] = torch.as_tensor(scaled + args.gamma * truncation_values, dtype=torch.float32)  # T-REX
+        finished = log_episodes(writer, episode_sums, true_rewards, learned, final_x, step_dones, global_step)  # log:
+        truncation_values[:] = 0.0  # Baselines
 
         # bootstrap value if not done; truncation counts as termination unless --bootstrap-truncated (as in Baselines)
         with torch.no_grad():
@@ -847,7 +649,7 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
         var_y = np.var(y_true)
         explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
 
-        sps = int((global_step - (first_iteration - 1) * batch_size) / (time.time() - start_time))
+        sps = int((global_step - (first_iteration - 1) * batch_size) / (time.time() - start_time))  # resume:
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
         writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
@@ -857,40 +659,20 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
         writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
-        if recent_true:
-            print(
-                f"PPO iteration {iteration:4d}/{num_iterations} step {global_step:9,d} SPS {sps:5d} | last episodes: "
-                f"true return {np.mean(recent_true):8.1f} learned {np.mean(recent_learned):8.1f} "
-                f"distance {np.mean(recent_distance):7.2f}",
-                flush=True,
-            )
-            recent_true, recent_learned, recent_distance = [], [], []
-        if iteration % args.save_every == 0 or iteration == num_iterations:
-            state = {
-                "agent": agent.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "obs_rms": obs_rms.state_dict(),
-                "return_rms": return_rms.state_dict(),
-                "member_rms": learned_reward.member_rms.state_dict(),
-                "iteration": iteration,
-                "global_step": global_step,
-                "torch_rng": torch.get_rng_state(),
-                "numpy_rng": np.random.get_state(),
-            }
-            save_atomic(ckpt_path, lambda p: torch.save(state, p))
+        if finished:  # log:
+            true_r, learned_r, distance = np.mean(finished, 0)
+            print(f"PPO iteration {iteration:4d}/{num_iterations} step {global_step:9,d} SPS {sps:5d} | last episodes: "
+                  f"true return {true_r:8.1f} learned {learned_r:8.1f} distance {distance:7.2f}", flush=True)  # fmt: skip
+        if iteration % args.save_every == 0 or iteration == num_iterations:  # resume:
+            save_checkpoint(ckpt_path, state, iteration, global_step)
     envs.close()
     return agent, obs_rms, global_step
 
 
-def save_policy(path, agent, obs_rms, env_id):
-    """The policy together with its observation-normalisation statistics, which it cannot act without."""
-    save_atomic(path, lambda p: torch.save({"env": env_id, "agent": agent.state_dict(), "obs_rms": obs_rms.state_dict()}, p))
-
-
 # ---- Policy evaluation (paper §5.1: forward distance = final x position, 5 stochastic rollouts) ----
-def evaluate_policy(agent, obs_rms, env_id, episodes, seed, video_path=None):
-    env = make_env(env_id, render_mode="rgb_array" if video_path else None)()
-    returns, distances, frames = [], [], []
+def evaluate_policy(agent, obs_rms, env_id, episodes, seed):
+    env = make_env(env_id)()
+    returns, distances = [], []
     generator = torch.Generator().manual_seed(seed)
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
@@ -902,38 +684,147 @@ def evaluate_policy(agent, obs_rms, env_id, episodes, seed, video_path=None):
             obs, reward, terminated, truncated, info = env.step(np.clip(action, env.action_space.low, env.action_space.high))
             ep_return += reward
             done = terminated or truncated
-            if video_path and ep == 0:
-                frames.append(env.render())
         returns.append(ep_return)
         distances.append(float(info["x_position"]))
     env.close()
-    if video_path:
-        from PIL import Image  # ships with matplotlib
+    return {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
+            "mean_distance": float(np.mean(distances)), "std_distance": float(np.std(distances)),
+            "returns": [float(r) for r in returns], "distances": distances}  # fmt: skip
 
-        os.makedirs(os.path.dirname(video_path), exist_ok=True)
-        images = [Image.fromarray(f) for f in frames[::2]]
-        save_atomic(
-            video_path, lambda p: images[0].save(p, format="GIF", save_all=True, append_images=images[1:], duration=40)
+
+def run(args):
+    t0 = time.time()
+    obs_dim, act_dim, num_train, demos = check_inputs(args)
+    run_dir = make_run_dir(args)
+    torch.set_flush_denormal(True)  # speed: the L2-decayed reward nets produce subnormals, which slow CPU matmuls
+
+    # demos and their ranking
+    train_demos = demos[:num_train]
+    true_returns = np.array([d.true_return for d in train_demos])
+    order = rank_demos(train_demos, args.ranking, args.noise_swaps, np.random.default_rng([args.seed, 98]))
+    ranks = np.empty(num_train, np.int64)
+    ranks[order] = np.arange(num_train)  # ranks[i] = position of train_demos[i] in the ranking
+    correctness = total_order_correctness(order, true_returns)
+    best_distance = max(d.distance for d in train_demos)
+    print(f"{args.env}: {num_train} demos (of {len(demos)}), best return {true_returns.max():.1f}, best distance "
+          f"{best_distance:.2f}; ranking '{args.ranking}', total order correctness {correctness:.3f}")  # fmt: skip
+    writer = SummaryWriter(run_dir)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    # reward learning, or a saved reward
+    reward_path = os.path.join(run_dir, "reward_model.pt")
+    reward_source = args.reward_model or (reward_path if args.resume and os.path.exists(reward_path) else None)
+    if reward_source is None:
+        ensemble, val_accuracies = learn_reward(
+            train_demos, ranks, writer, args.seed, args.ensemble_size, args.num_pairs, args.num_val_pairs, args.snippet_len,
+            args.snippet_mode, args.reward_steps, args.reward_batch_size, args.reward_lr, args.reward_l2
+        )  # fmt: skip
+    else:
+        ensemble = load_reward_model(reward_source, args.env, obs_dim)
+        print(f"loaded reward ensemble from {reward_source}")
+        obs_flat, lengths, offsets, episodes = flatten_demos(train_demos)
+        rng = np.random.default_rng([args.seed, 99])
+        val_pairs = sample_pairs(
+            lengths, offsets, episodes, ranks, args.num_val_pairs, args.snippet_len, args.snippet_mode, rng
         )
-    return {
-        "episodes": episodes,
-        "mean_return": float(np.mean(returns)),
-        "std_return": float(np.std(returns)),
-        "mean_distance": float(np.mean(distances)),
-        "std_distance": float(np.std(distances)),
-        "returns": [float(r) for r in returns],
-        "distances": distances,
-    }
+        val_pairs = [np.broadcast_to(field, (len(ensemble.member_std), len(field))) for field in val_pairs]
+        val_accuracies = pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
+    if reward_source != reward_path:
+        save_reward_model(reward_path, ensemble, args.env, obs_dim)
+    reward_metrics = evaluate_reward(ensemble, demos, num_train, val_accuracies, run_dir, writer, args.env, args.ranking)
+    m = reward_metrics
+    heldout = "n/a" if m["spearman_heldout"] is None else f"{m['spearman_heldout']:.3f}"
+    print(f"reward: val accuracy {m['val_accuracy']:.3f} | Spearman all {m['spearman_all']:.3f}, held out {heldout} | "
+          f"Pearson all {m['pearson_all']:.3f}")  # fmt: skip
+
+    # PPO on the learned reward, then the policy's evaluation
+    policy_metrics, total_steps = None, 0
+    if not args.reward_only:
+        agent, obs_rms, total_steps = train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer)
+        save_policy(os.path.join(run_dir, "policy.pt"), agent, obs_rms, args.env)
+        eval_seed = args.seed * 1000 + EVAL_SEED_OFFSET
+        policy_metrics = evaluate_policy(agent, obs_rms, args.env, args.eval_episodes, eval_seed)
+        writer.add_scalar("eval/mean_distance", policy_metrics["mean_distance"], total_steps)
+        writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
+        print(f"policy: distance {policy_metrics['mean_distance']:.2f} +- {policy_metrics['std_distance']:.2f}, "
+              f"return {policy_metrics['mean_return']:.1f} (best demo distance {best_distance:.2f})")  # fmt: skip
+
+    demo_stats = {"best_return": float(true_returns.max()), "mean_return": float(true_returns.mean())}
+    demo_stats |= {"best_distance": float(best_distance), "mean_distance": float(np.mean([d.distance for d in train_demos]))}
+    results = {"env": args.env, "algo": "trex", "seed": args.seed, "stage": args.stage if args.num_demos is None else None,
+               "num_demos": num_train, "ranking": args.ranking, "noise_swaps": args.noise_swaps,
+               "total_order_correctness": correctness, "demos": demo_stats, "reward": reward_metrics, "policy": policy_metrics,
+               "ctrl_cost": args.ctrl_cost, "total_timesteps": total_steps, "wall_time_s": time.time() - t0,
+               "cpu_time_s": time.process_time(),  # all threads of this process, however many runs shared the cores
+               "command": "python " + " ".join(sys.argv), "args": vars(args)}  # fmt: skip
+    save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))
+    writer.close()
+    print(f"results: {os.path.join(run_dir, 'results.json')}")
 
 
-def main():
-    silence_settotalmass_warning()
-    env = env_from_argv(sys.argv[1:], Args.env)
-    args = tyro.cli(Args, default=Args(env=env, **env_defaults(env)))
+# ---- input checks, files and resume ----
+def env_from_argv(argv, default):
+    """The --env (or --env-id) value on the command line, read before tyro parses the rest."""
+    for i, arg in enumerate(argv):
+        if arg in ("--env", "--env-id") and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(("--env=", "--env-id=")):
+            return arg.split("=", 1)[1]
+    return default
+
+
+class UserError(Exception):
+    """Bad input: reported as one line, exit status 1."""
+
+
+def save_atomic(path, save_fn):
+    """Write through a temp name so that a killed run never leaves a half-written file."""
+    tmp = path + ".tmp"
+    save_fn(tmp)
+    os.replace(tmp, path)
+
+
+def silence_settotalmass_warning():
+    """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
+    warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
+    mujoco.set_mju_user_warning(
+        lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr)
+    )
+
+
+DEMO_KEYS = "obs actions rewards x_position traj_ptr episode_ptr traj_checkpoint traj_return traj_distance meta".split()
+COUNTS = "ensemble_size num_pairs num_val_pairs snippet_len reward_steps reward_batch_size total_timesteps num_envs num_steps"
+COUNTS = (COUNTS + " num_minibatches update_epochs eval_episodes save_every").split()  # each must be >= 1
+
+
+def load_demos(path, env_id):
+    """Read a gen_demos_ppo.py file; list of Demo sorted worst -> best by true return."""
+    make = f"python gen_demos_ppo.py --env {env_id}"
+    if not os.path.exists(path):
+        raise UserError(f"demo file '{path}' not found; make one with: {make}")
     try:
-        run(args)
-    except UserError as e:
-        sys.exit(f"error: {e}")
+        with np.load(path, allow_pickle=False) as f:
+            if missing := [k for k in DEMO_KEYS if k not in f.files]:
+                raise UserError(f"'{path}' is not a demo file (missing {', '.join(missing)}); make one with: {make}")
+            data = {k: f[k] for k in ("obs", "traj_ptr", "episode_ptr", "traj_checkpoint", "traj_return", "traj_distance")}
+            meta = json.loads(str(f["meta"]))
+    except UserError:
+        raise
+    except ValueError:  # np.load's answer to a file that is no .npz archive
+        raise UserError(f"'{path}' is not a demo file (not an .npz archive); make one with: {make}") from None
+    except Exception as e:
+        raise UserError(f"cannot read demo file '{path}' ({type(e).__name__}): it is corrupt; regenerate it: {make}") from None
+    if meta.get("env_id") != env_id:
+        raise UserError(f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env {meta.get('env_id')}")
+    if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
+        options = f"{meta.get('env_kwargs', {})}, this script uses {ENV_KWARGS.get(env_id, {})}"
+        raise UserError(f"demo file '{path}' was made with env options {options}; regenerate it: {make}")
+    demos, traj_ptr, episode_ptr = [], data["traj_ptr"], data["episode_ptr"]
+    for i, (start, end) in enumerate(zip(traj_ptr[:-1], traj_ptr[1:])):
+        episode_lengths = np.diff(episode_ptr[(episode_ptr >= start) & (episode_ptr <= end)])
+        true_return, distance = float(data["traj_return"][i]), float(data["traj_distance"][i])
+        demos.append(Demo(data["obs"][start:end], episode_lengths, true_return, distance, int(data["traj_checkpoint"][i])))
+    return sorted(demos, key=lambda d: d.true_return)
 
 
 def check_inputs(args):
@@ -942,21 +833,21 @@ def check_inputs(args):
         raise UserError(f"unknown env '{args.env}'; use a Gymnasium MuJoCo id such as HalfCheetah-v5, Hopper-v5, Ant-v5")
     with make_env(args.env)() as probe:
         if not isinstance(probe.unwrapped, MujocoEnv):
-            raise UserError(
-                f"'{args.env}' is not a MuJoCo env; trex_mujoco.py runs HalfCheetah-v5, Hopper-v5, Ant-v5 and other MuJoCo ids"
-            )
+            raise UserError(f"'{args.env}' is not a MuJoCo env; trex_mujoco.py runs HalfCheetah-v5, Hopper-v5, Ant-v5, ...")
         obs_dim, act_dim = probe.observation_space.shape[0], probe.action_space.shape[0]
-    if args.num_demos is not None:
-        num_train = args.num_demos
-    elif args.env in STAGES and 1 <= args.stage <= len(STAGES[args.env]):
-        num_train = STAGES[args.env][args.stage - 1]
-    else:
-        raise UserError(
-            f"{args.env} has no stage {args.stage} (stages: {STAGES.get(args.env, 'none')}); "
-            f"choose another --stage or give --num-demos N"
-        )
-    if args.snippet_len < 1:
-        raise UserError(f"--snippet-len must be >= 1, got {args.snippet_len}")
+    for name in COUNTS:
+        if getattr(args, name) < 1:
+            raise UserError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    rollout = args.num_envs * args.num_steps
+    if args.total_timesteps < rollout or args.num_minibatches > rollout:
+        raise UserError(f"a rollout of --num-envs x --num-steps = {rollout} steps needs --total-timesteps >= {rollout} and "
+                        f"--num-minibatches <= {rollout}, got {args.total_timesteps} and {args.num_minibatches}")  # fmt: skip
+    if args.num_demos is not None and args.num_demos < 2:
+        raise UserError(f"--num-demos must be >= 2 (a ranking needs two demos), got {args.num_demos}")
+    if args.num_demos is None and not (args.env in STAGES and 1 <= args.stage <= len(STAGES[args.env])):
+        raise UserError(f"{args.env} has no stage {args.stage} (stages: {STAGES.get(args.env, 'none')}); "
+                        "choose another --stage or give --num-demos N")  # fmt: skip
+    num_train = args.num_demos or STAGES[args.env][args.stage - 1]
     if args.ctrl_cost < 0:
         raise UserError(f"--ctrl-cost must be >= 0, got {args.ctrl_cost}")
     if args.ranking == "noisy" and args.noise_swaps < 1:
@@ -964,11 +855,9 @@ def check_inputs(args):
     demos = load_demos(args.demos, args.env)
     if demos[0].obs.shape[1] != obs_dim:
         raise UserError(f"demo file '{args.demos}' has {demos[0].obs.shape[1]}-d observations, {args.env} has {obs_dim}")
-    if not 2 <= num_train <= len(demos):
-        raise UserError(
-            f"need {num_train} demos, but '{args.demos}' holds {len(demos)}; pass a smaller --num-demos "
-            f"or stage, or make more with gen_demos_ppo.py --num-checkpoints"
-        )
+    if num_train > len(demos):
+        raise UserError(f"need {num_train} demos, but '{args.demos}' holds {len(demos)}; pass a smaller --num-demos "
+                        "or stage, or make more with gen_demos_ppo.py --num-checkpoints")  # fmt: skip
     too_short = [d.checkpoint for d in demos[:num_train] if len(d.obs) < args.snippet_len]
     if args.snippet_mode == "window" and too_short:
         raise UserError(f"demos from checkpoints {too_short} are shorter than --snippet-len {args.snippet_len}")
@@ -977,10 +866,8 @@ def check_inputs(args):
     return obs_dim, act_dim, num_train, demos
 
 
-def run(args):
-    t0 = time.time()
-    command = "python " + " ".join(sys.argv)
-    obs_dim, act_dim, num_train, demos = check_inputs(args)
+def make_run_dir(args):
+    """runs/<run_name>: a new run refuses a folder that holds one, --resume needs it."""
     demo_set = f"s{args.stage}" if args.num_demos is None else f"n{args.num_demos}"
     run_name = args.run_name or f"{args.env}__trex__{demo_set}__{args.ranking}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
@@ -989,116 +876,65 @@ def run(args):
     if not args.resume and os.path.exists(os.path.join(run_dir, "reward_model.pt")):
         raise UserError(f"{run_dir} already holds a run; pass --resume to continue it, or another --run-name")
     os.makedirs(run_dir, exist_ok=True)
-    torch.set_flush_denormal(True)  # the L2-decayed reward nets produce subnormals, which slow CPU matmuls
+    return run_dir
 
-    train_demos = demos[:num_train]
-    true_returns = np.array([d.true_return for d in train_demos])
-    order = rank_demos(train_demos, args.ranking, args.noise_swaps, np.random.default_rng([args.seed, 98]))
-    ranks = np.empty(num_train, np.int64)
-    ranks[order] = np.arange(num_train)  # ranks[i] = position of train_demos[i] in the ranking
-    correctness = total_order_correctness(order, true_returns)
-    best_distance = max(d.distance for d in train_demos)
-    print(
-        f"{args.env}: {num_train} demos (of {len(demos)}), best return {true_returns.max():.1f}, best distance "
-        f"{best_distance:.2f}; ranking '{args.ranking}', total order correctness {correctness:.3f}"
-    )
 
-    writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    reward_path = os.path.join(run_dir, "reward_model.pt")
-    reward_source = args.reward_model or (reward_path if args.resume and os.path.exists(reward_path) else None)
-    phase_s, phase_start = {"demos": time.time() - t0}, time.time()  # wall-clock seconds of each phase, this process
-    if reward_source is None:
-        # the stacked reward nets run on torch's default threads: every core (OMP_NUM_THREADS limits them)
-        ensemble, val_accuracies = learn_reward(train_demos, ranks, obs_dim, args, writer)
-        save_reward_model(reward_path, ensemble, args.env, obs_dim)
-    else:
-        ensemble = load_reward_model(reward_source, args.env, obs_dim)
-        print(f"loaded reward ensemble from {reward_source}")
-        obs_flat, lengths, offsets, episodes = flatten_demos(train_demos)
-        val_pairs = sample_pairs(
-            lengths,
-            offsets,
-            episodes,
-            ranks,
-            args.num_val_pairs,
-            args.snippet_len,
-            args.snippet_mode,
-            np.random.default_rng([args.seed, 99]),
-        )
-        val_pairs = [np.broadcast_to(field, (len(ensemble.member_std), len(field))) for field in val_pairs]
-        val_accuracies = pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
-        if reward_source != reward_path:
-            save_reward_model(reward_path, ensemble, args.env, obs_dim)
-    phase_s["reward"], phase_start = time.time() - phase_start, time.time()
-    reward_metrics = evaluate_reward(
-        ensemble,
-        demos,
-        num_train,
-        val_accuracies,
-        run_dir,
-        writer,
-        args.env,
-        args.ranking,
-        args.seed * 1000 + EVAL_SEED_OFFSET,
-    )
-    phase_s["reward_evaluation"], phase_start = time.time() - phase_start, time.time()
-    m = reward_metrics
-    heldout = "n/a" if m["spearman_heldout"] is None else f"{m['spearman_heldout']:.3f}"
-    print(
-        f"reward: val accuracy {m['val_accuracy']:.3f} | Spearman all {m['spearman_all']:.3f}, held out "
-        f"{heldout} | Pearson all {m['pearson_all']:.3f}"
-        f" | mean r per state: random policy {m['mean_reward_per_state_random']:.2f}, worst demo "
-        f"{m['mean_reward_per_state_worst_demo']:.2f}, best demo {m['mean_reward_per_state_best_demo']:.2f}"
-    )
+def save_reward_model(path, ensemble, env_id, obs_dim):
+    saved = {"env": env_id, "obs_dim": obs_dim, "ensemble_size": len(ensemble.member_std), "state_dict": ensemble.state_dict()}
+    save_atomic(path, lambda p: torch.save(saved, p))
 
-    policy_metrics, total_steps = None, 0
-    if not args.reward_only:
-        agent, obs_rms, total_steps = train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer)
-        save_policy(os.path.join(run_dir, "policy.pt"), agent, obs_rms, args.env)
-        phase_s["ppo"], phase_start = time.time() - phase_start, time.time()
-        video = os.path.join(run_dir, "videos", "eval.gif") if args.capture_video else None
-        if video:
-            os.environ.setdefault("MUJOCO_GL", "egl")
-        policy_metrics = evaluate_policy(
-            agent, obs_rms, args.env, args.eval_episodes, args.seed * 1000 + EVAL_SEED_OFFSET, video
-        )
-        phase_s["policy_evaluation"] = time.time() - phase_start
-        writer.add_scalar("eval/mean_distance", policy_metrics["mean_distance"], total_steps)
-        writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
-        print(
-            f"policy: distance {policy_metrics['mean_distance']:.2f} +- {policy_metrics['std_distance']:.2f}, "
-            f"return {policy_metrics['mean_return']:.1f} (best demo distance {best_distance:.2f})"
-        )
 
-    results = {
-        "env": args.env,
-        "algo": "trex",
-        "seed": args.seed,
-        "stage": args.stage if args.num_demos is None else None,
-        "num_demos": num_train,
-        "ranking": args.ranking,
-        "noise_swaps": args.noise_swaps,
-        "total_order_correctness": correctness,
-        "demos": {
-            "best_return": float(true_returns.max()),
-            "mean_return": float(true_returns.mean()),
-            "best_distance": float(best_distance),
-            "mean_distance": float(np.mean([d.distance for d in train_demos])),
-        },
-        "reward": reward_metrics,
-        "policy": policy_metrics,
-        "ctrl_cost": args.ctrl_cost,
-        "total_timesteps": total_steps,
-        "wall_time_s": time.time() - t0,
-        "cpu_time_s": time.process_time(),  # all threads of this process: the CPU cost, however many runs shared the cores
-        "phase_wall_time_s": phase_s,
-        "command": command,
-        "args": vars(args),
-    }
-    save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))
-    writer.close()
-    print(f"results: {os.path.join(run_dir, 'results.json')}")
+def load_reward_model(path, env_id, obs_dim):
+    if not os.path.exists(path):
+        raise UserError(f"reward model '{path}' not found; train one with: python trex_mujoco.py --env {env_id} --reward-only")
+    try:
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        ensemble = RewardEnsemble(saved["obs_dim"], saved["ensemble_size"])
+        ensemble.load_state_dict(saved["state_dict"])
+    except Exception as e:
+        raise UserError(
+            f"cannot read reward model '{path}' ({type(e).__name__}); it is corrupt or not a trex_mujoco.py reward_model.pt"
+        ) from None
+    if saved["env"] != env_id or saved["obs_dim"] != obs_dim:
+        raise UserError(f"reward model '{path}' was learned for {saved['env']}, not {env_id}")
+    return ensemble
+
+
+def save_checkpoint(path, state, iteration, global_step):
+    """state: name -> object with state_dict(); saved with the iteration, the step and the RNG states."""
+    checkpoint = {name: x.state_dict() for name, x in state.items()}
+    checkpoint |= {"iteration": iteration, "global_step": global_step}
+    checkpoint |= {"torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
+    save_atomic(path, lambda p: torch.save(checkpoint, p))
+
+
+def load_checkpoint(path, state):
+    """Restore what save_checkpoint saved, if the run folder holds it (only --resume reaches one that does); returns
+    (first iteration, global step)."""
+    if not os.path.exists(path):
+        return 1, 0
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    for name, x in state.items():
+        x.load_state_dict(checkpoint[name])
+    torch.set_rng_state(checkpoint["torch_rng"])
+    np.random.set_state(checkpoint["numpy_rng"])
+    print(f"resumed PPO at iteration {checkpoint['iteration'] + 1} (step {checkpoint['global_step']:,})")
+    return checkpoint["iteration"] + 1, checkpoint["global_step"]
+
+
+def save_policy(path, agent, obs_rms, env_id):
+    """The policy together with its observation-normalisation statistics, which it cannot act without."""
+    save_atomic(path, lambda p: torch.save({"env": env_id, "agent": agent.state_dict(), "obs_rms": obs_rms.state_dict()}, p))
+
+
+def main():
+    silence_settotalmass_warning()
+    env = env_from_argv(sys.argv[1:], Args.env)
+    args = tyro.cli(Args, default=Args(env=env, demos=os.path.join(REPO_DIR, "demos", f"{env}.npz")))
+    try:
+        run(args)
+    except UserError as e:
+        sys.exit(f"error: {e}")
 
 
 if __name__ == "__main__":

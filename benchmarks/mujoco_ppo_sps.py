@@ -95,7 +95,11 @@ def reward_learning_step_time(args, threads):
             pass
 
     start = time.time()
-    tm.learn_reward(train, np.arange(len(train)), train[0].obs.shape[1], run_args, NullWriter())
+    a = run_args
+    tm.learn_reward(
+        train, np.arange(len(train)), NullWriter(), a.seed, a.ensemble_size, a.num_pairs, a.num_val_pairs, a.snippet_len,
+        a.snippet_mode, a.reward_steps, a.reward_batch_size, a.reward_lr, a.reward_l2,
+    )  # fmt: skip
     seconds = (time.time() - start) / args.reward_steps
     obs_dim = train[0].obs.shape[1]
     macs_per_state = obs_dim * 256 + 256 * 256 + 256

@@ -416,7 +416,7 @@ def noise_study(folders, out):
         rw, p = r["reward"], r["policy"]
         print(
             f"| {name} | {r.get('noise_swaps') or 0} | {r['total_order_correctness']:.3f} | {rw['spearman_heldout']:.3f} "
-            f"| {rw['mean_reward_per_state_random']:+.2f} | {p['mean_distance']:.2f} | {p['mean_return']:.0f} |"
+            f"| {rw.get('mean_reward_per_state_random', np.nan):+.2f} | {p['mean_distance']:.2f} | {p['mean_return']:.0f} |"
         )
     for best in sorted({r["demos"]["best_distance"] for *_, r in each}):
         ax.axhline(best, color="C3", linestyle="--", label=f"best demo ({best:.2f})")

@@ -14,6 +14,14 @@ from conftest import REPO, run_script
 SHIPPED = {env: os.path.join(REPO, "demos", f"{env}.npz") for env in tm.STAGES}
 
 
+def learn(demos, ranks, args):
+    """tm.learn_reward with the settings of args, as tm.run calls it."""
+    return tm.learn_reward(
+        demos, ranks, _NullWriter(), args.seed, args.ensemble_size, args.num_pairs, args.num_val_pairs, args.snippet_len,
+        args.snippet_mode, args.reward_steps, args.reward_batch_size, args.reward_lr, args.reward_l2,
+    )  # fmt: skip
+
+
 def tiny_run(total_timesteps=2048):
     return [
         "--reward-steps",
@@ -149,7 +157,7 @@ def test_stacked_ensemble_trains_like_separate_members():
         seed=5,
     )
     initial = tm.RewardEnsemble(11, 3, seed=5)
-    ensemble, _ = tm.learn_reward(demos, np.arange(4), 11, args, _NullWriter())
+    ensemble, _ = learn(demos, np.arange(4), args)
     obs_flat, lengths, offsets, episodes = tm.flatten_demos(demos)
     for k in range(3):  # member k alone: its own init, pairs, minibatches and Adam, no stacking
         layers = [nn.Linear(*w.shape[1:]) for w in initial.weights]
@@ -188,18 +196,7 @@ def _ensemble_with_std(std):
     return ensemble
 
 
-def test_demo_std_reward_is_the_mean_of_std_normalised_members_minus_ctrl_penalty():
-    ensemble = _ensemble_with_std([2.0, 0.5])
-    obs = np.random.default_rng(0).normal(size=(4, 1, 3)).astype(np.float32)
-    action = np.array([[1.0, -1.0], [0.5, 0.0], [0.0, 0.0], [-0.2, 0.3]])[:, None]
-    with torch.no_grad():
-        r0, r1 = ensemble(torch.as_tensor(obs[:, 0])).numpy()
-    expected = (r0 / 2.0 + r1 / 0.5) / 2 - 0.1 * np.array([2.0, 0.25, 0.0, 0.13])
-    reward = tm.LearnedReward(ensemble, "demo_std", 0.1)(obs, action)
-    np.testing.assert_allclose(reward[:, 0], expected, rtol=1e-5, atol=1e-7)
-
-
-@pytest.mark.parametrize("rl_reward", ["demo_std", "running_std", "authors"])
+@pytest.mark.parametrize("rl_reward", ["running_std", "authors"])
 def test_rollout_reward_in_one_pass_equals_the_per_step_reward(rl_reward):
     """One batched pass over a rollout gives what one call per step (as the env steps) gives, running stats included."""
     ensemble = _ensemble_with_std([2.0, 0.5, 1.5])
@@ -233,7 +230,7 @@ def test_running_std_rewards_follow_the_authors_wrapper():
 def test_member_std_is_the_std_over_demo_states():
     demos = tm.load_demos(SHIPPED["HalfCheetah-v5"], "HalfCheetah-v5")[:3]
     args = tm.Args(ensemble_size=2, reward_steps=5, num_pairs=50, num_val_pairs=20)
-    ensemble, _ = tm.learn_reward(demos, np.arange(3), 17, args, _NullWriter())
+    ensemble, _ = learn(demos, np.arange(3), args)
     obs = torch.as_tensor(np.concatenate([d.obs for d in demos]))
     with torch.no_grad():
         per_member = ensemble(obs)
@@ -276,7 +273,7 @@ def test_help_shows_the_defaults_of_the_chosen_env(tmp_path):
     assert result.returncode == 0, result.stderr
     help_text = " ".join(result.stdout.split())
     assert "Hopper-v5.npz" in help_text and "HalfCheetah-v5.npz" not in help_text
-    assert os.path.exists(tm.Args(env="Hopper-v5", **tm.env_defaults("Hopper-v5")).demos)
+    assert os.path.exists(os.path.join(tm.REPO_DIR, "demos", "Hopper-v5.npz"))
 
 
 class _NullWriter:
@@ -289,7 +286,7 @@ def _small_reward(seed, steps):
     demos = tm.load_demos(SHIPPED["HalfCheetah-v5"], "HalfCheetah-v5")
     train = demos[: tm.STAGES["HalfCheetah-v5"][0]]
     args = tm.Args(seed=seed, ensemble_size=1, reward_steps=steps, num_pairs=2000, num_val_pairs=500)
-    ensemble, val_acc = tm.learn_reward(train, np.arange(len(train)), 17, args, _NullWriter())
+    ensemble, val_acc = learn(train, np.arange(len(train)), args)
     return ensemble, val_acc, demos, len(train)
 
 
@@ -373,6 +370,10 @@ def test_shipped_demo_files_are_small_and_self_describing():
         "corrupt_reward_model",
         "snippet_len",
         "ctrl_cost",
+        "text_file",
+        "zero_demos",
+        "negative_reward_steps",
+        "short_run",
     ],
 )
 def test_bad_input_gives_one_clear_line(case, tmp_path):
@@ -380,6 +381,8 @@ def test_bad_input_gives_one_clear_line(case, tmp_path):
     corrupt.write_bytes(b"PK\x03\x04 this is not a zip archive")
     not_demo = tmp_path / "other.npz"
     np.savez(not_demo, x=np.zeros(3))
+    text_file = tmp_path / "notes.txt"
+    text_file.write_text("these are not demos\n")
     with_contact_forces = tmp_path / "ant105.npz"
     np.savez(
         with_contact_forces,
@@ -398,6 +401,10 @@ def test_bad_input_gives_one_clear_line(case, tmp_path):
         "corrupt_reward_model": (["--reward-model", str(corrupt)], "cannot read reward model"),
         "snippet_len": (["--snippet-mode", "episode", "--snippet-len", "0"], "--snippet-len must be >= 1"),
         "ctrl_cost": (["--ctrl-cost", "-1"], "--ctrl-cost must be >= 0"),
+        "text_file": (["--demos", str(text_file)], "is not a demo file (not an .npz archive)"),
+        "zero_demos": (["--num-demos", "0"], "--num-demos must be >= 2"),
+        "negative_reward_steps": (["--reward-steps", "-5"], "--reward-steps must be >= 1, got -5"),
+        "short_run": (["--total-timesteps", "100"], "needs --total-timesteps >= 2048"),
     }[case]
     result = run_script("trex_mujoco.py", *args, "--run-name", "bad", cwd=tmp_path)
     assert result.returncode != 0
@@ -406,12 +413,18 @@ def test_bad_input_gives_one_clear_line(case, tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.parametrize("name", tm.COUNTS)
+def test_every_count_below_one_is_refused(name):
+    with pytest.raises(tm.UserError, match=f"--{name.replace('_', '-')} must be >= 1, got 0"):
+        tm.check_inputs(tm.Args(**{name: 0}))
+
+
 def test_stage_beyond_the_env_table_is_rejected():
     with pytest.raises(tm.UserError, match="has no stage 3"):
         tm.run(tm.Args(env="Ant-v5", stage=3))
 
 
-@pytest.mark.parametrize("option", ["--snippet-mode", "--rl-reward", "--ctrl-action"])
+@pytest.mark.parametrize("option", ["--snippet-mode", "--rl-reward", "--ranking"])
 def test_unknown_choice_is_rejected_before_anything_is_written(option, tmp_path):
     result = run_script("trex_mujoco.py", option, "bogus", "--run-name", "bad", cwd=tmp_path)
     assert result.returncode != 0 and option in result.stderr and "bogus" in result.stderr
@@ -444,9 +457,6 @@ def test_tiny_end_to_end_run_writes_results_and_reloadable_artefacts(tmp_path, t
         assert key in results
     assert results["algo"] == "trex" and results["num_demos"] == 8 and results["total_timesteps"] == 2048
     assert results["ctrl_cost"] == 0.1  # the authors' weight
-    phases = results["phase_wall_time_s"]  # every phase timed, together within the run's wall-clock
-    assert list(phases) == ["demos", "reward", "reward_evaluation", "ppo", "policy_evaluation"]
-    assert all(t > 0 for t in phases.values()) and sum(phases.values()) <= results["wall_time_s"]
     assert results["cpu_time_s"] > 0
     assert set(results["reward"]) >= {"val_accuracy", "pearson_all", "spearman_all", "pearson_heldout", "spearman_heldout"}
     assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "mean_distance", "std_distance"}
