@@ -254,28 +254,26 @@ def snippet_returns(ensemble, obs_flat, starts, lengths, snippet_len):
 
 
 def pair_accuracy(ensemble, obs_flat, pairs, snippet_len):
-    """Fraction of pairs each member orders like the ranking, (K,); pairs as sample_pairs returns, stacked per member."""
-    start_a, len_a, start_b, len_b, label = pairs
+    """Fraction of the pairs (as sample_pairs returns them) that each member orders like the ranking, (K,)."""
+    start_a, len_a, start_b, len_b, label = (np.broadcast_to(field, (len(ensemble.member_std), len(field))) for field in pairs)
     with torch.inference_mode():
         starts, lengths = np.concatenate([start_a, start_b], 1), np.concatenate([len_a, len_b], 1)
         ret_a, ret_b = snippet_returns(ensemble, obs_flat, starts, lengths, snippet_len).chunk(2, 1)
     return ((ret_b > ret_a).long() == torch.as_tensor(label)).float().mean(-1).numpy()
 
 
-def learn_reward(demos, ranks, writer, seed, ensemble_size, num_pairs, num_val_pairs, snippet_len, snippet_mode, steps,
+def learn_reward(demos, ranks, val_pairs, writer, seed, ensemble_size, num_pairs, snippet_len, snippet_mode, steps,
                  batch_size, lr, l2):  # fmt: skip
     """Reward inference (paper §4, §5.1): each member on its own random pairs and minibatches, Adam, L2 on the weights
     (the authors' code); all members in one stacked model. Returns the ensemble, with the std of each member over the
-    demo states, and the members' validation accuracies."""
+    demo states; val_pairs (shared by the members) only show progress."""
     obs_flat, lengths, offsets, episodes = flatten_demos(demos)
     ensemble = RewardEnsemble(obs_flat.shape[1], ensemble_size, seed)
-    train_pairs, val_pairs = [], []
-    for k in range(ensemble_size):
-        pair_rng = np.random.default_rng([seed, k])
-        for pairs, n in ((train_pairs, num_pairs), (val_pairs, num_val_pairs)):
-            pairs.append(sample_pairs(lengths, offsets, episodes, ranks, n, snippet_len, snippet_mode, pair_rng))
+    train_pairs = []
+    for k in range(ensemble_size):  # member k's pairs depend on (seed, k) only
+        rng = np.random.default_rng([seed, k])
+        train_pairs.append(sample_pairs(lengths, offsets, episodes, ranks, num_pairs, snippet_len, snippet_mode, rng))
     start_a, len_a, start_b, len_b, label = [np.stack(field) for field in zip(*train_pairs)]  # each (K, num_pairs)
-    val_pairs = [np.stack(field) for field in zip(*val_pairs)]
     minibatch_rngs = [np.random.default_rng([seed, k, 1]) for k in range(ensemble_size)]
     optimizer = optim.Adam(ensemble.parameters(), lr=lr)
     rows = np.arange(ensemble_size)[:, None]
@@ -300,7 +298,7 @@ def learn_reward(demos, ranks, writer, seed, ensemble_size, num_pairs, num_val_p
     print()
     with torch.inference_mode():
         ensemble.member_std.copy_(ensemble(obs_flat).std(1))
-    return ensemble, pair_accuracy(ensemble, obs_flat, val_pairs, snippet_len).tolist()
+    return ensemble
 
 
 # ---- Reward evaluation (paper §5.1 "Reward Extrapolation", Fig. 3) ----
@@ -714,21 +712,18 @@ def run(args):
     # reward learning, or a saved reward
     reward_path = os.path.join(run_dir, "reward_model.pt")
     reward_source = args.reward_model or (reward_path if args.resume and os.path.exists(reward_path) else None)
+    obs_flat, lengths, offsets, episodes = flatten_demos(train_demos)
+    rng = np.random.default_rng([args.seed, 99])  # validation pairs: one set for every member, learned or loaded
+    val_pairs = sample_pairs(lengths, offsets, episodes, ranks, args.num_val_pairs, args.snippet_len, args.snippet_mode, rng)
     if reward_source is None:
-        ensemble, val_accuracies = learn_reward(
-            train_demos, ranks, writer, args.seed, args.ensemble_size, args.num_pairs, args.num_val_pairs, args.snippet_len,
+        ensemble = learn_reward(
+            train_demos, ranks, val_pairs, writer, args.seed, args.ensemble_size, args.num_pairs, args.snippet_len,
             args.snippet_mode, args.reward_steps, args.reward_batch_size, args.reward_lr, args.reward_l2
         )  # fmt: skip
     else:
         ensemble = load_reward_model(reward_source, args.env, obs_dim)
         print(f"loaded reward ensemble from {reward_source}")
-        obs_flat, lengths, offsets, episodes = flatten_demos(train_demos)
-        rng = np.random.default_rng([args.seed, 99])
-        val_pairs = sample_pairs(
-            lengths, offsets, episodes, ranks, args.num_val_pairs, args.snippet_len, args.snippet_mode, rng
-        )
-        val_pairs = [np.broadcast_to(field, (len(ensemble.member_std), len(field))) for field in val_pairs]
-        val_accuracies = pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
+    val_accuracies = pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
     if reward_source != reward_path:
         save_reward_model(reward_path, ensemble, args.env, obs_dim)
     reward_metrics = evaluate_reward(ensemble, demos, num_train, val_accuracies, run_dir, writer, args.env, args.ranking)

@@ -87,8 +87,8 @@ def reward_learning_step_time(args, threads):
     torch.set_flush_denormal(True)
     demos = tm.load_demos(os.path.join(REPO, "demos", f"{args.env}.npz"), args.env)
     train = demos[: tm.STAGES[args.env][0]]
-    # few validation pairs: the one validation pass at the last step then costs next to nothing
-    run_args = tm.Args(env=args.env, reward_steps=args.reward_steps, num_pairs=5000, num_val_pairs=10)
+    # few validation pairs: the validation pass at the last step then costs next to nothing
+    run_args = tm.Args(env=args.env, reward_steps=args.reward_steps, num_pairs=5000)
 
     class NullWriter:
         def add_scalar(self, *a, **k):
@@ -96,8 +96,10 @@ def reward_learning_step_time(args, threads):
 
     start = time.time()
     a = run_args
+    _, lengths, offsets, episodes = tm.flatten_demos(train)
+    val_pairs = tm.sample_pairs(lengths, offsets, episodes, np.arange(len(train)), 10, 40, "episode", np.random.default_rng(0))
     tm.learn_reward(
-        train, np.arange(len(train)), NullWriter(), a.seed, a.ensemble_size, a.num_pairs, a.num_val_pairs, a.snippet_len,
+        train, np.arange(len(train)), val_pairs, NullWriter(), a.seed, a.ensemble_size, a.num_pairs, a.snippet_len,
         a.snippet_mode, a.reward_steps, a.reward_batch_size, a.reward_lr, a.reward_l2,
     )  # fmt: skip
     seconds = (time.time() - start) / args.reward_steps

@@ -15,11 +15,17 @@ SHIPPED = {env: os.path.join(REPO, "demos", f"{env}.npz") for env in tm.STAGES}
 
 
 def learn(demos, ranks, args):
-    """tm.learn_reward with the settings of args, as tm.run calls it."""
-    return tm.learn_reward(
-        demos, ranks, _NullWriter(), args.seed, args.ensemble_size, args.num_pairs, args.num_val_pairs, args.snippet_len,
+    """tm.learn_reward with the settings of args, as tm.run calls it; returns the ensemble and its validation accuracies."""
+    obs_flat, lengths, offsets, episodes = tm.flatten_demos(demos)
+    rng = np.random.default_rng([args.seed, 99])
+    val_pairs = tm.sample_pairs(
+        lengths, offsets, episodes, ranks, args.num_val_pairs, args.snippet_len, args.snippet_mode, rng
+    )
+    ensemble = tm.learn_reward(
+        demos, ranks, val_pairs, _NullWriter(), args.seed, args.ensemble_size, args.num_pairs, args.snippet_len,
         args.snippet_mode, args.reward_steps, args.reward_batch_size, args.reward_lr, args.reward_l2,
     )  # fmt: skip
+    return ensemble, tm.pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
 
 
 def tiny_run(total_timesteps=2048):

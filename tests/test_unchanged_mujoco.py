@@ -87,7 +87,7 @@ def outputs(workdir):
             )
         events = EventAccumulator(run_dir).Reload()
         for tag in events.Tags()["scalars"]:
-            if tag != "charts/SPS" and not tag.startswith("reward/mean_reward_per_state"):
+            if tag != "charts/SPS":
                 numbers[f"{name}/tb/{tag}"] = [e.value for e in events.Scalars(tag)]
     return numbers, hashes
 
@@ -101,7 +101,6 @@ def test_tiny_runs_give_the_recorded_numbers(tmp_path):
         os.replace(GOLDEN + ".tmp", GOLDEN)
         pytest.skip("recorded " + GOLDEN)
     golden = json.load(open(GOLDEN))
-    golden["numbers"] = {k: v for k, v in golden["numbers"].items() if "/tb/reward/mean_reward_per_state" not in k}
     assert sorted(numbers) == sorted(golden["numbers"])
     for key, expected in golden["numbers"].items():
         if os.environ.get("GOLDEN_EXACT"):
