@@ -536,7 +536,7 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
     episode_sums = np.zeros((3, args.num_envs))  # log: true return, learned return and length of each env's episode
     start_time = time.time()
 
-    for iteration in range(first_iteration, num_iterations + 1):
+    for iteration in range(first_iteration, num_iterations + 1):  # resume:
         frac = 1.0 - (iteration - 1.0) / num_iterations
         lrnow = frac * args.learning_rate
         optimizer.param_groups[0]["lr"] = lrnow
@@ -553,17 +553,18 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
             logprobs[step] = logprob
 
             raw_actions[step] = action.numpy()  # T-REX: the control penalty sees the raw action (the authors' code)
+            # log: the true reward, for the logs only; the action clipped here, where the control penalty sees it raw
             raw_obs, true_rewards[step], terminations, truncations, infos = envs.step(np.clip(action.numpy(), low, high))
-            done = terminations | truncations
+            done = terminations | truncations  # T-REX
             reached_obs[step] = raw_obs  # T-REX: r_hat(s_{t+1}); on a reset step s_{t+1} is final_obs
-            for i in np.flatnonzero(done):
-                reached_obs[step, i] = infos["final_obs"][i]  # T-REX
+            for i in np.flatnonzero(done):  # T-REX
+                reached_obs[step, i] = infos["final_obs"][i]
                 final_x[step, i] = infos["final_info"]["x_position"][i]  # log:
             if args.bootstrap_truncated:  # Baselines: off, as in Baselines
                 truncation_values[step] = truncation_bootstrap(agent, obs_rms, reached_obs[step], truncations & ~terminations)
             obs_rms.update(raw_obs)  # Baselines
             next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), dtype=torch.float32)  # Baselines
-            next_done = torch.as_tensor(done, dtype=torch.float32)
+            next_done = torch.as_tensor(done, dtype=torch.float32)  # Baselines: next_obs is normalised above
 
         learned = learned_reward(reached_obs, raw_actions)  # T-REX: the learned reward of the whole rollout in one pass
         step_dones = torch.cat([dones[1:], next_done[None]]).bool().numpy()  # Baselines: the return scaling restarts
@@ -589,9 +590,9 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
             returns = advantages + values
 
         # flatten the batch
-        b_obs = obs.reshape((-1, obs_dim))
+        b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
         b_logprobs = logprobs.reshape(-1)
-        b_actions = actions.reshape((-1, act_dim))
+        b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
         b_advantages = advantages.reshape(-1)
         b_returns = returns.reshape(-1)
         b_values = values.reshape(-1)
@@ -656,7 +657,7 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
         writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
         writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
-        writer.add_scalar("charts/SPS", sps, global_step)
+        writer.add_scalar("charts/SPS", sps, global_step)  # resume: steps of this process
         if finished:  # log:
             true_r, learned_r, distance = np.mean(finished, 0)
             print(f"PPO iteration {iteration:4d}/{num_iterations} step {global_step:9,d} SPS {sps:5d} | last episodes: "
