@@ -1,15 +1,15 @@
-"""Behavioral Cloning from Observation (Torabi et al. 2018), the T-REX paper's first baseline (§5, App. C),
-on MuJoCo and Atari (chosen from the env id), fed the same demo files as trex_mujoco.py / trex_atari.py.
+"""Behavioral Cloning from Observation (Torabi et al. 2018), the T-REX paper's first baseline (§5, App. C), on MuJoCo and
+Atari (chosen from the env id), fed the same demo files as trex_mujoco.py / trex_atari.py.
 
     python bco.py --env HalfCheetah-v5 --stage 1
     python bco.py --env BreakoutNoFrameskip-v4
 
-1. a uniform-random policy plays --pre-steps steps; its transitions (s, a, s') train an inverse dynamics
-   model a ~ P(a | s, s') (MuJoCo: MLP regression; Atari: DQN CNN on both 4x84x84 stacks, 8x84x84);
+1. a uniform-random policy plays --pre-steps steps; its transitions (s, a, s') train an inverse dynamics model
+   a ~ P(a | s, s') (MuJoCo: MLP regression; Atari: DQN CNN on both 4x84x84 stacks, 8x84x84);
 2. the model labels the demo state pairs with actions (the demo actions are never used to learn);
-3. a policy is behaviour-cloned on the labelled demo states (MuJoCo: the best demo of the stage, as the
-   paper; Atari: all 12 demos). BCO(alpha): --iterations rounds of alpha * pre-steps policy steps added
-   to the inverse model's data, relabel, re-clone; alpha = 0 is the paper's.
+3. a policy is behaviour-cloned on the labelled demo states (MuJoCo: the best demo of the stage, as the paper; Atari:
+   all 12 demos). BCO(alpha): --iterations rounds of alpha * pre-steps policy steps added to the inverse model's data,
+   relabel, re-clone; alpha = 0 is the paper's.
 """
 
 import hashlib
@@ -18,11 +18,13 @@ import os
 import random
 import sys
 import time
+import zipfile
 from dataclasses import dataclass
+from functools import partial
 from typing import Annotated, Optional
 
-# The frame resize is two small matmuls per step; OpenBLAS threads waking for each can make env steps
-# many times slower when the cores are busy. Set before numpy loads.
+# speed: the frame resize is two small matmuls per step; OpenBLAS threads waking for each can make env steps many times
+# slower when the cores are busy. Set before numpy loads.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import ale_py  # noqa: E402
@@ -79,126 +81,12 @@ class Args:
     """Atari: use the GPU when there is one"""
 
 
-def env_from_argv(argv, default):
-    """The --env (or --env-id) value on the command line, read before tyro parses the rest."""
-    for i, arg in enumerate(argv):
-        if arg in ("--env", "--env-id") and i + 1 < len(argv):
-            return argv[i + 1]
-        if arg.startswith(("--env=", "--env-id=")):
-            return arg.split("=", 1)[1]
-    return default
-
-
-def env_defaults(env_id):
-    """The Args defaults that depend on the env: its shipped demo file and the evaluation episodes. An unknown
-    env gets the MuJoCo values (run() then rejects it in one line)."""
-    atari = env_id in gym.registry and is_atari(env_id)
-    return {"demos": os.path.join(HERE, "demos", f"{env_id}.npz"), "eval_episodes": 30 if atari else 5}
-
-
-def is_atari(env_id):
-    return "ale_py" in str(gym.spec(env_id).entry_point)
-
-
-class UserError(Exception):
-    """Bad input: reported as one line, exit status 1."""
-
-
-def save_atomic(path, save_fn):
-    """Write through a temp name so that a killed run never leaves a half-written file."""
-    tmp = path + ".tmp"
-    save_fn(tmp)
-    os.replace(tmp, path)
-
-
-def silence_settotalmass_warning():
-    """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
-    warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
-    mujoco.set_mju_user_warning(
-        lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr)
-    )
-
-
 # ---- Env makers (the T-REX scripts' stacks) ----
 def make_mujoco_env(env_id):
     def thunk():
         return gym.make(env_id, **ENV_KWARGS.get(env_id, {}))
 
     return thunk
-
-
-class NoopReset(gym.Wrapper):
-    """Up to 30 no-ops after reset, drawn from the env's seeded RNG (so a reset seed fixes them)."""
-
-    def __init__(self, env, noop_max=30):
-        super().__init__(env)
-        self.noop_max = noop_max
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        for _ in range(self.unwrapped.np_random.integers(1, self.noop_max + 1)):
-            obs, _, terminated, truncated, info = self.env.step(0)
-            if terminated or truncated:
-                obs, info = self.env.reset()
-        return obs, info
-
-
-class MaxAndSkip(gym.Wrapper):
-    """Repeat the action 4 frames, sum the rewards, observe the pixel max of the last 2 RGB frames."""
-
-    def __init__(self, env, skip=4):
-        super().__init__(env)
-        self.skip = skip
-        self.frames = np.zeros((2, *env.observation_space.shape), np.uint8)
-
-    def step(self, action):
-        total_reward = 0.0
-        for i in range(self.skip):
-            obs, reward, terminated, truncated, info = self.env.step(action)
-            if i >= self.skip - 2:
-                self.frames[i - (self.skip - 2)] = obs
-            total_reward += reward
-            if terminated or truncated:
-                break
-        return self.frames.max(0), total_reward, terminated, truncated, info
-
-
-class FireReset(gym.Wrapper):
-    """Press FIRE (then action 2) after reset, for games that wait for it."""
-
-    def reset(self, **kwargs):
-        self.env.reset(**kwargs)
-        for action in (1, 2):
-            obs, _, terminated, truncated, info = self.env.step(action)
-            if terminated or truncated:
-                obs, info = self.env.reset()
-        return obs, info
-
-
-def area_resize_matrix(n_in, n_out):
-    """(n_out, n_in) weights of an area-average resize (OpenCV's INTER_AREA when shrinking)."""
-    scale = n_in / n_out
-    weights = np.zeros((n_out, n_in), np.float32)
-    for i in range(n_out):
-        lo, hi = i * scale, (i + 1) * scale
-        for j in range(int(lo), min(int(np.ceil(hi)), n_in)):
-            weights[i, j] = (min(hi, j + 1) - max(lo, j)) / scale
-    return weights
-
-
-class WarpFrame(gym.ObservationWrapper):
-    """RGB -> gray (ITU-R 601 luma, rounded to uint8) -> 84x84 by area averaging, the full screen."""
-
-    def __init__(self, env, size=84):
-        super().__init__(env)
-        h, w, _ = env.observation_space.shape
-        self.rows, self.cols = area_resize_matrix(h, size), area_resize_matrix(w, size).T
-        self.observation_space = gym.spaces.Box(0, 255, (size, size), np.uint8)
-
-    def observation(self, obs):
-        rgb = obs.astype(np.float32)
-        gray = np.round(0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2])
-        return np.round(self.rows @ gray @ self.cols).astype(np.uint8)
 
 
 def make_atari_env(env_id):
@@ -217,8 +105,7 @@ def make_atari_env(env_id):
 # ---- Demonstrations: state pairs (s_t, s_{t+1}) within episodes; actions only for a marked report ----
 @dataclass
 class Transitions:
-    """Observations and where each transition's s_t is (s_{t+1} is the next one); never across an
-    episode end."""
+    """Observations and where each transition's s_t is (s_{t+1} is the next one); never across an episode end."""
 
     obs: np.ndarray  # MuJoCo (N, obs_dim) float32; Atari (N, 84, 84) uint8 frames
     now: np.ndarray  # (M,) index of s_t (MuJoCo: a row of obs; Atari: the newest frame of the stack)
@@ -231,52 +118,18 @@ def stacks(frames, index, first):
     return frames[np.maximum(index[:, None] + np.arange(-3, 1), first[:, None])]
 
 
-def read_demo_file(path, env_id):
-    make = f"make one with: python gen_demos_ppo.py --env {env_id}"
-    if not os.path.exists(path):
-        raise UserError(f"demo file '{path}' not found; {make}")
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
-        meta = json.loads(str(data["meta"]))
-    except Exception as e:
-        raise UserError(
-            f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a demo file; {make}"
-        ) from None
-    if meta.get("env_id") != env_id:
-        raise UserError(
-            f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
-            f"{meta.get('env_id')} or a demo file for {env_id}"
-        )
-    return data, meta
-
-
 def load_mujoco_demo(path, env_id, stage):
     """The best trajectory of the stage's worst-N set (paper §5.1: BCO gets the best demo only)."""
     data, meta = read_demo_file(path, env_id)
-    missing = [k for k in ("obs", "actions", "traj_ptr", "episode_ptr", "traj_return", "traj_distance") if k not in data]
-    if missing:
-        raise UserError(f"'{path}' is not a MuJoCo demo file (missing {', '.join(missing)})")
-    if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
-        raise UserError(
-            f"demo file '{path}' was made with env options {meta.get('env_kwargs', {})}, this script "
-            f"uses {ENV_KWARGS.get(env_id, {})}; regenerate it with: python gen_demos_ppo.py --env {env_id}"
-        )
-    if env_id not in STAGES or not 1 <= stage <= len(STAGES[env_id]):
-        raise UserError(f"{env_id} has no stage {stage} (stages: {STAGES.get(env_id, 'none')})")
+    check_mujoco_demos(data, meta, path, env_id, stage)
     num = STAGES[env_id][stage - 1]
-    order = np.argsort(data["traj_return"], kind="stable")
-    if num > len(order):
-        raise UserError(f"stage {stage} needs {num} demos, but '{path}' holds {len(order)}")
-    best = order[num - 1]
+    best = np.argsort(data["traj_return"], kind="stable")[num - 1]
     start, end = data["traj_ptr"][best], data["traj_ptr"][best + 1]
     ep = data["episode_ptr"]
     bounds = np.concatenate([[start], ep[(ep > start) & (ep < end)], [end]]) - start
-    obs = data["obs"][start:end]
     now = np.concatenate([np.arange(a, b - 1) for a, b in zip(bounds[:-1], bounds[1:])])
-    demo = Transitions(obs, now, now, data["actions"][start:end][now])
-    info = {"return": float(data["traj_return"][best]), "distance": float(data["traj_distance"][best]), "num_demos": num}
-    return demo, info
+    demo = Transitions(data["obs"][start:end], now, now, data["actions"][start:end][now])
+    return demo, {"return": float(data["traj_return"][best]), "distance": float(data["traj_distance"][best]), "num_demos": num}
 
 
 def load_atari_demos(path, env_id):
@@ -288,19 +141,16 @@ def load_atari_demos(path, env_id):
         frames, ptr = cached_replay(data, meta, env_id, path)
     else:
         raise UserError(f"'{path}' is not an Atari demo file; make one with: python gen_demos_ppo.py --env {env_id}")
-    keep = ~data.get("episode_extrapolation", np.zeros(len(ptr) - 1, bool))
-    now = np.concatenate([np.arange(ptr[i], ptr[i + 1] - 1) for i in np.flatnonzero(keep)])
-    first = np.concatenate([np.full(ptr[i + 1] - 1 - ptr[i], ptr[i]) for i in np.flatnonzero(keep)])
+    keep = np.flatnonzero(~data.get("episode_extrapolation", np.zeros(len(ptr) - 1, bool)))
+    now = np.concatenate([np.arange(ptr[i], ptr[i + 1] - 1) for i in keep])
+    first = np.concatenate([np.full(ptr[i + 1] - 1 - ptr[i], ptr[i]) for i in keep])
     actions = None
     if "frames" not in data:  # the replay form knows the actions: kept only to report the model's accuracy
         aptr = data["episode_ptr"]
-        actions = np.concatenate([data["actions"][aptr[i] : aptr[i + 1]] for i in np.flatnonzero(keep)]).astype(np.int64)
+        actions = np.concatenate([data["actions"][aptr[i] : aptr[i + 1]] for i in keep]).astype(np.int64)
     scores = data["episode_return"][keep]
-    return Transitions(frames, now, first, actions), {
-        "return": float(scores.max()),
-        "mean_return": float(scores.mean()),
-        "num_demos": int(keep.sum()),
-    }
+    info = {"return": float(scores.max()), "mean_return": float(scores.mean()), "num_demos": len(keep)}
+    return Transitions(frames, now, first, actions), info
 
 
 def cached_replay(data, meta, env_id, path):
@@ -439,25 +289,55 @@ class Domain:
         return F.mse_loss(output, torch.as_tensor(target, dtype=torch.float32))
 
     def bc_loss(self, output, target):
-        """Atari: cross-entropy of the action logits; MuJoCo: Gaussian NLL (the policy outputs mean and
-        log-std, so that evaluation samples actions as the T-REX scripts' policies do)."""
+        """Atari: cross-entropy of the action logits; MuJoCo: Gaussian NLL (the policy outputs mean and log-std, so that
+        evaluation samples actions as the T-REX scripts' policies do)."""
         if self.atari:
             return self.idm_loss(output, target)
         mean, log_std = output.chunk(2, -1)
         log_std = log_std.clamp(-5, 2)
         return (((torch.as_tensor(target) - mean) / log_std.exp()) ** 2 / 2 + log_std).sum(-1).mean()
 
+    def obs_input(self, obs):
+        """The policy's input for one env observation."""
+        if self.atari:
+            return torch.as_tensor(obs[None], device=self.device)
+        return torch.as_tensor((obs[None] - self.obs_mean) / self.obs_std, dtype=torch.float32)
+
     def labels(self, output):
         return output.argmax(1).cpu().numpy() if self.atari else output.clamp(-1, 1).detach().numpy()
 
 
-def train(net, inputs, targets, loss_fn, steps, args, rng, writer, tag):
-    """Adam (lr, L2 as weight decay) on random minibatches of the rows; returns the last mean loss."""
-    optimizer = torch.optim.Adam(net.parameters(), lr=args.lr, weight_decay=args.l2)
-    n, running = len(targets), []
+def make_nets(env, atari, random_data, device):
+    """The input handling, the inverse model and the policy (MuJoCo inputs normalised by the random data's statistics)."""
+    if atari:
+        num_actions = env.action_space.n
+        return Domain(True, device=device), DQNNet(8, num_actions).to(device), DQNNet(4, num_actions).to(device)
+    domain = Domain(False, random_data.obs.mean(0), random_data.obs.std(0) + 1e-6)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    return domain, MLP(2 * obs_dim, act_dim), MLP(obs_dim, 2 * act_dim)
+
+
+def cloned_policy(policy_net, domain, env):
+    """BCO(alpha)'s interaction policy: the cloned policy's most likely action (MuJoCo: its mean, clipped)."""
+
+    def act(obs):
+        with torch.no_grad():
+            out = policy_net(domain.obs_input(obs))
+        if domain.atari:
+            return int(out.argmax())
+        return np.clip(out.chunk(2, -1)[0].numpy()[0], env.action_space.low, env.action_space.high)
+
+    return act
+
+
+def train(net, inputs, rows, targets, loss_fn, steps, tag, lr, l2, batch_size, rng, writer):
+    """Adam (lr, L2 as weight decay) on random minibatches of the rows (net(inputs(rows)) against targets[rows]); returns
+    the last mean loss."""
+    optimizer = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=l2)
+    running = []
     for step in range(1, steps + 1):
-        rows = rng.integers(0, n, args.batch_size)
-        loss = loss_fn(net(inputs(rows)), targets[rows])
+        batch = rows[rng.integers(0, len(rows), batch_size)]
+        loss = loss_fn(net(inputs(batch)), targets[batch])
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -469,9 +349,10 @@ def train(net, inputs, targets, loss_fn, steps, args, rng, writer, tag):
     return float(last)
 
 
-def predict(net, inputs, n, domain, chunk=256):
+def predict(net, inputs, rows, domain, chunk=256):
+    """The net's labels (Atari: actions, MuJoCo: clipped to [-1, 1]) of inputs(rows), chunk rows at a time."""
     with torch.no_grad():
-        return np.concatenate([domain.labels(net(inputs(np.arange(s, min(s + chunk, n))))) for s in range(0, n, chunk)])
+        return np.concatenate([domain.labels(net(inputs(rows[s : s + chunk]))) for s in range(0, len(rows), chunk)])
 
 
 def idm_quality(predicted, true, atari):
@@ -489,11 +370,10 @@ def evaluate_policy(policy_net, env_id, atari, domain, episodes, seed):
         done, score = False, 0.0
         while not done:
             with torch.no_grad():
+                out = policy_net(domain.obs_input(obs)).cpu()
                 if atari:
-                    logits = policy_net(torch.as_tensor(obs[None], device=domain.device)).cpu()
-                    action = int(torch.multinomial(logits.softmax(-1), 1, generator=generator))
+                    action = int(torch.multinomial(out.softmax(-1), 1, generator=generator))
                 else:
-                    out = policy_net(torch.as_tensor((obs[None] - domain.obs_mean) / domain.obs_std, dtype=torch.float32))
                     mean, log_std = out.chunk(2, -1)
                     action = (mean + log_std.clamp(-5, 2).exp() * torch.randn(mean.shape, generator=generator)).numpy()[0]
                     action = np.clip(action, env.action_space.low, env.action_space.high)
@@ -504,12 +384,8 @@ def evaluate_policy(policy_net, env_id, atari, domain, episodes, seed):
         if not atari:
             distances.append(float(info["x_position"]))
     env.close()
-    result = {
-        "episodes": episodes,
-        "mean_return": float(np.mean(returns)),
-        "std_return": float(np.std(returns)),
-        "returns": [float(r) for r in returns],
-    }
+    result = {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns))}
+    result["returns"] = [float(r) for r in returns]
     if atari:
         result["best_episode"] = float(np.max(returns))
     else:
@@ -517,34 +393,12 @@ def evaluate_policy(policy_net, env_id, atari, domain, episodes, seed):
     return result
 
 
-def main():
-    env = env_from_argv(sys.argv[1:], Args.env)
-    args = tyro.cli(Args, default=Args(env=env, **env_defaults(env)))
-    silence_settotalmass_warning()
-    # Adam's L2 term drives the weights of dead units geometrically to 0, through float32's denormal
-    # range, where CPU convolutions crawl (the Breakout IDM slowed from 0.12 to 0.5 s per step)
-    torch.set_flush_denormal(True)
-    try:
-        run(args)
-    except UserError as e:
-        sys.exit(f"error: {e}")
-
-
 def run(args):
     t0 = time.time()
-    command = "python " + " ".join(sys.argv)
-    if args.env not in gym.registry:
-        raise UserError(
-            f"unknown env '{args.env}'; use a MuJoCo id such as HalfCheetah-v5 or an Atari id such as BreakoutNoFrameskip-v4"
-        )
-    if args.eval_episodes < 1:
-        raise UserError(f"--eval-episodes must be at least 1, not {args.eval_episodes}")
+    check_args(args)
     atari = is_atari(args.env)
     demo, demo_info = load_atari_demos(args.demos, args.env) if atari else load_mujoco_demo(args.demos, args.env, args.stage)
-    episodes = args.eval_episodes
-    run_name = args.run_name or f"{args.env}__bco__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
-    os.makedirs(run_dir, exist_ok=True)
+    run_dir = make_run_dir(args.run_name or f"{args.env}__bco__{args.seed}__{int(time.time())}")
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -556,6 +410,7 @@ def run(args):
     env = (make_atari_env(args.env) if atari else make_mujoco_env(args.env))()
     env.action_space.seed(args.seed)
     rng = np.random.default_rng(args.seed)
+    fit = dict(lr=args.lr, l2=args.l2, batch_size=args.batch_size, rng=rng, writer=writer)
     print(
         f"{args.env}: BCO on {len(demo.now)} demo transitions ({demo_info['num_demos']} demos"
         f"{'' if atari else ', the best of stage ' + str(args.stage)}); {args.pre_steps:,} random steps"
@@ -563,133 +418,265 @@ def run(args):
 
     # 1. pre-demonstration interaction: a uniform-random policy; 10 % held out to measure the model
     random_data = collect(env, lambda obs: env.action_space.sample(), args.pre_steps, args.seed, atari)
-    if atari:
-        domain = Domain(True, device=device)
-        num_actions = env.action_space.n
-        idm, policy_net = DQNNet(8, num_actions).to(device), DQNNet(4, num_actions).to(device)
-    else:
-        obs_mean, obs_std = random_data.obs.mean(0), random_data.obs.std(0) + 1e-6
-        domain = Domain(False, obs_mean, obs_std)
-        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-        idm, policy_net = MLP(2 * obs_dim, act_dim), MLP(obs_dim, 2 * act_dim)
-
+    domain, idm, policy_net = make_nets(env, atari, random_data, device)
     held = rng.permutation(len(random_data.now))
     held_out, idm_rows = held[: len(held) // 10], held[len(held) // 10 :]
-    data = random_data
-    history = []
+    data, history, demo_rows, extra_steps = random_data, [], np.arange(len(demo.now)), int(args.alpha * args.pre_steps)
     for round_ in range(args.iterations + 1):
         # 2. inverse dynamics model on the interaction transitions
-        idm_loss = train(
-            idm,
-            lambda rows: domain.idm_input(data, idm_rows[rows]),
-            data.actions[idm_rows],
-            domain.idm_loss,
-            args.idm_steps,
-            args,
-            rng,
-            writer,
-            f"idm_round{round_}",
-        )
-        held_quality = idm_quality(
-            predict(idm, lambda rows: domain.idm_input(random_data, held_out[rows]), len(held_out), domain),
-            random_data.actions[held_out],
-            atari,
-        )
+        pairs = partial(domain.idm_input, data)
+        idm_loss = train(idm, pairs, idm_rows, data.actions, domain.idm_loss, args.idm_steps, f"idm_round{round_}", **fit)
         # 3. label the demo state pairs, then behaviour-clone on them
-        inferred = predict(idm, lambda rows: domain.idm_input(demo, rows), len(demo.now), domain)
-        demo_quality = idm_quality(inferred, demo.actions, atari) if demo.actions is not None else None  # report only
-        bc_loss = train(
-            policy_net,
-            lambda rows: domain.states(demo, rows),
-            inferred,
-            domain.bc_loss,
-            args.bc_steps,
-            args,
-            rng,
-            writer,
-            f"bc_round{round_}",
-        )
-        name = "accuracy" if atari else "mse"
-        print(
-            f"round {round_}: inverse model held-out random {name} {held_quality:.3f}"
-            + (
-                ""
-                if demo_quality is None
-                else f", on demo transitions {demo_quality:.3f} (demo actions used for this report only)"
-            )
-        )
-        writer.add_scalar(f"idm/heldout_random_{name}", held_quality, round_)
-        if demo_quality is not None:
-            writer.add_scalar(f"idm/demo_{name}", demo_quality, round_)
-        history.append(
-            {
-                "round": round_,
-                "idm_loss": idm_loss,
-                "bc_loss": bc_loss,
-                f"idm_heldout_{name}": held_quality,
-                f"idm_demo_{name}": demo_quality,
-            }
-        )
+        inferred = predict(idm, partial(domain.idm_input, demo), demo_rows, domain)
+        states = partial(domain.states, demo)
+        bc_loss = train(policy_net, states, demo_rows, inferred, domain.bc_loss, args.bc_steps, f"bc_round{round_}", **fit)
+        held_labels = predict(idm, partial(domain.idm_input, random_data), held_out, domain)
+        held_quality = idm_quality(held_labels, random_data.actions[held_out], atari)
+        demo_quality = None if demo.actions is None else idm_quality(inferred, demo.actions, atari)  # a report only
+        history.append(report_round(round_, idm_loss, bc_loss, held_quality, demo_quality, atari, writer))
         if round_ < args.iterations:  # BCO(alpha): more interaction with the cloned policy
-
-            def cloned(obs):
-                with torch.no_grad():
-                    if atari:
-                        return int(policy_net(torch.as_tensor(obs[None], device=device)).argmax())
-                    mean = policy_net(
-                        torch.as_tensor((obs[None] - domain.obs_mean) / domain.obs_std, dtype=torch.float32)
-                    ).chunk(2, -1)[0]
-                    return np.clip(mean.numpy()[0], env.action_space.low, env.action_space.high)
-
-            extra = collect(env, cloned, int(args.alpha * args.pre_steps), args.seed + round_ + 1, atari)
-            offset = len(data.now)
+            extra = collect(env, cloned_policy(policy_net, domain, env), extra_steps, args.seed + round_ + 1, atari)
+            idm_rows = np.concatenate([idm_rows, len(data.now) + np.arange(len(extra.now))])
             data = merge(data, extra)
-            idm_rows = np.concatenate([idm_rows, offset + np.arange(len(extra.now))])
     env.close()
 
+    episodes = args.eval_episodes
     policy_metrics = evaluate_policy(policy_net, args.env, atari, domain, episodes, args.seed * 1000 + EVAL_SEED_OFFSET)
     # obs_rms: the MuJoCo policy's input normalisation, (obs - mean) / std with the random-interaction statistics
     obs_rms = None if atari else {"mean": domain.obs_mean, "std": domain.obs_std}
-    save_atomic(
-        os.path.join(run_dir, "policy.pt"),
-        lambda p: torch.save(
-            {"env": args.env, "agent": policy_net.state_dict(), "obs_rms": obs_rms, "idm": idm.state_dict()}, p
-        ),
-    )
+    policy = {"env": args.env, "agent": policy_net.state_dict(), "obs_rms": obs_rms, "idm": idm.state_dict()}
+    save_atomic(os.path.join(run_dir, "policy.pt"), lambda p: torch.save(policy, p))
+    m = policy_metrics
     if atari:
-        print(
-            f"policy: score {policy_metrics['mean_return']:.1f} +- {policy_metrics['std_return']:.1f} over {episodes} "
-            f"games, best {policy_metrics['best_episode']:g} (best demo {demo_info['return']:g})"
-        )
+        print(f"policy: score {m['mean_return']:.1f} +- {m['std_return']:.1f} over {episodes} games, best", end=" ")
+        print(f"{m['best_episode']:g} (best demo {demo_info['return']:g})")
     else:
-        print(
-            f"policy: distance {policy_metrics['mean_distance']:.2f} +- {policy_metrics['std_distance']:.2f}, return "
-            f"{policy_metrics['mean_return']:.1f} (cloned demo: distance {demo_info['distance']:.2f})"
-        )
+        print(f"policy: distance {m['mean_distance']:.2f} +- {m['std_distance']:.2f}, return {m['mean_return']:.1f}", end=" ")
+        print(f"(cloned demo: distance {demo_info['distance']:.2f})")
     writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], 0)
     demos_summary = {"best_return": demo_info["return"]}
     demos_summary.update({"mean_return": demo_info["mean_return"]} if atari else {"best_distance": demo_info["distance"]})
-    results = {
-        "env": args.env,
-        "algo": "bco",
-        "seed": args.seed,
-        "stage": None if atari else args.stage,
-        "num_demos": demo_info["num_demos"],
-        "demo_transitions": int(len(demo.now)),
-        "demos": demos_summary,
-        "alpha": args.alpha,
-        "iterations": args.iterations,
-        "inverse_model": history,
-        "policy": policy_metrics,
-        "total_timesteps": int(args.pre_steps + args.iterations * int(args.alpha * args.pre_steps)),
-        "wall_time_s": time.time() - t0,
-        "cpu_time_s": time.process_time(),  # all threads of this process: the CPU cost, however many runs shared the cores
-        "command": command,
-        "args": vars(args),
-    }
-    save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))
+    results = {"env": args.env, "algo": "bco", "seed": args.seed, "stage": None if atari else args.stage}
+    results.update(num_demos=demo_info["num_demos"], demo_transitions=int(len(demo.now)), demos=demos_summary)
+    results.update(alpha=args.alpha, iterations=args.iterations, inverse_model=history, policy=policy_metrics)
+    results["total_timesteps"] = int(args.pre_steps + args.iterations * extra_steps)
     writer.close()
-    print(f"results: {os.path.join(run_dir, 'results.json')}")
+    write_results(os.path.join(run_dir, "results.json"), results, t0, args)
+
+
+def report_round(round_, idm_loss, bc_loss, held_quality, demo_quality, atari, writer):
+    """Print and log a round's losses and the inverse model's quality (MuJoCo MSE, Atari accuracy); its results entry."""
+    name = "accuracy" if atari else "mse"
+    note = "" if demo_quality is None else f", on demo transitions {demo_quality:.3f} (demo actions used for this report only)"
+    print(f"round {round_}: inverse model held-out random {name} {held_quality:.3f}{note}")
+    writer.add_scalar(f"idm/heldout_random_{name}", held_quality, round_)
+    if demo_quality is not None:
+        writer.add_scalar(f"idm/demo_{name}", demo_quality, round_)
+    entry = {"round": round_, "idm_loss": idm_loss, "bc_loss": bc_loss, f"idm_heldout_{name}": held_quality}
+    return entry | {f"idm_demo_{name}": demo_quality}
+
+
+# ---- Atari wrappers: OpenAI Baselines' (CleanRL imports them from stable-baselines3), as the T-REX scripts ----
+class NoopReset(gym.Wrapper):
+    """Up to 30 no-ops after reset, drawn from the env's seeded RNG (so a reset seed fixes them)."""
+
+    def __init__(self, env, noop_max=30):
+        super().__init__(env)
+        self.noop_max = noop_max
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        for _ in range(self.unwrapped.np_random.integers(1, self.noop_max + 1)):
+            obs, _, terminated, truncated, info = self.env.step(0)
+            if terminated or truncated:
+                obs, info = self.env.reset()
+        return obs, info
+
+
+class MaxAndSkip(gym.Wrapper):
+    """Repeat the action 4 frames, sum the rewards, observe the pixel max of the last 2 RGB frames."""
+
+    def __init__(self, env, skip=4):
+        super().__init__(env)
+        self.skip = skip
+        self.frames = np.zeros((2, *env.observation_space.shape), np.uint8)
+
+    def step(self, action):
+        total_reward = 0.0
+        for i in range(self.skip):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            if i >= self.skip - 2:
+                self.frames[i - (self.skip - 2)] = obs
+            total_reward += reward
+            if terminated or truncated:
+                break
+        return self.frames.max(0), total_reward, terminated, truncated, info
+
+
+class FireReset(gym.Wrapper):
+    """Press FIRE (then action 2) after reset, for games that wait for it."""
+
+    def reset(self, **kwargs):
+        self.env.reset(**kwargs)
+        for action in (1, 2):
+            obs, _, terminated, truncated, info = self.env.step(action)
+            if terminated or truncated:
+                obs, info = self.env.reset()
+        return obs, info
+
+
+def area_resize_matrix(n_in, n_out):
+    """(n_out, n_in) weights of an area-average resize (OpenCV's INTER_AREA when shrinking)."""
+    scale = n_in / n_out
+    weights = np.zeros((n_out, n_in), np.float32)
+    for i in range(n_out):
+        lo, hi = i * scale, (i + 1) * scale
+        for j in range(int(lo), min(int(np.ceil(hi)), n_in)):
+            weights[i, j] = (min(hi, j + 1) - max(lo, j)) / scale
+    return weights
+
+
+class WarpFrame(gym.ObservationWrapper):
+    """RGB -> gray (ITU-R 601 luma, rounded to uint8) -> 84x84 by area averaging, the full screen."""
+
+    def __init__(self, env, size=84):
+        super().__init__(env)
+        h, w, _ = env.observation_space.shape
+        self.rows, self.cols = area_resize_matrix(h, size), area_resize_matrix(w, size).T
+        self.observation_space = gym.spaces.Box(0, 255, (size, size), np.uint8)
+
+    def observation(self, obs):
+        rgb = obs.astype(np.float32)
+        gray = np.round(0.299 * rgb[..., 0] + 0.587 * rgb[..., 1] + 0.114 * rgb[..., 2])
+        return np.round(self.rows @ gray @ self.cols).astype(np.uint8)
+
+
+# ---- input checks and files ----
+def env_from_argv(argv, default):
+    """The --env (or --env-id) value on the command line, read before tyro parses the rest."""
+    for i, arg in enumerate(argv):
+        if arg in ("--env", "--env-id") and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(("--env=", "--env-id=")):
+            return arg.split("=", 1)[1]
+    return default
+
+
+def env_defaults(env_id):
+    """The Args defaults that depend on the env: its shipped demo file and the evaluation episodes. An unknown env gets
+    the MuJoCo values (run() then rejects it in one line)."""
+    atari = env_id in gym.registry and is_atari(env_id)
+    return {"demos": os.path.join(HERE, "demos", f"{env_id}.npz"), "eval_episodes": 30 if atari else 5}
+
+
+def is_atari(env_id):
+    return "ale_py" in str(gym.spec(env_id).entry_point)
+
+
+class UserError(Exception):
+    """Bad input: reported as one line, exit status 1."""
+
+
+def save_atomic(path, save_fn):
+    """Write through a temp name so that a killed run never leaves a half-written file."""
+    tmp = path + ".tmp"
+    save_fn(tmp)
+    os.replace(tmp, path)
+
+
+def silence_settotalmass_warning():
+    """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
+    warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
+    mujoco.set_mju_user_warning(
+        lambda msg: None if "settotalmass" in msg else print(f"MuJoCo warning: {msg}", file=sys.stderr)
+    )
+
+
+def check_args(args):
+    """Every count and size a run uses, the env and the demo file's form, before any file is written."""
+    if args.env not in gym.registry:
+        raise UserError(
+            f"unknown env '{args.env}'; use a MuJoCo id such as HalfCheetah-v5 or an Atari id such as BreakoutNoFrameskip-v4"
+        )
+    for name, least in {
+        "pre_steps": 10,
+        "idm_steps": 1,
+        "bc_steps": 1,
+        "batch_size": 1,
+        "eval_episodes": 1,
+        "iterations": 0,
+    }.items():
+        if getattr(args, name) < least:
+            raise UserError(f"--{name.replace('_', '-')} must be at least {least}, not {getattr(args, name)}")
+    if args.iterations > 0 and int(args.alpha * args.pre_steps) < 1:
+        raise UserError(
+            f"--alpha {args.alpha} x --pre-steps {args.pre_steps} gives no policy steps per round; pass a larger --alpha"
+        )
+    if os.path.isfile(args.demos) and not zipfile.is_zipfile(args.demos):
+        raise UserError(f"'{args.demos}' is not a demo file (not an .npz archive); make one with gen_demos_ppo.py")
+
+
+def check_mujoco_demos(data, meta, path, env_id, stage):
+    missing = [k for k in ("obs", "actions", "traj_ptr", "episode_ptr", "traj_return", "traj_distance") if k not in data]
+    if missing:
+        raise UserError(f"'{path}' is not a MuJoCo demo file (missing {', '.join(missing)})")
+    if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
+        raise UserError(
+            f"demo file '{path}' was made with env options {meta.get('env_kwargs', {})}, this script "
+            f"uses {ENV_KWARGS.get(env_id, {})}; regenerate it with: python gen_demos_ppo.py --env {env_id}"
+        )
+    if env_id not in STAGES or not 1 <= stage <= len(STAGES[env_id]):
+        raise UserError(f"{env_id} has no stage {stage} (stages: {STAGES.get(env_id, 'none')})")
+    if STAGES[env_id][stage - 1] > len(data["traj_return"]):
+        raise UserError(
+            f"stage {stage} needs {STAGES[env_id][stage - 1]} demos, but '{path}' holds {len(data['traj_return'])}"
+        )
+
+
+def read_demo_file(path, env_id):
+    make = f"make one with: python gen_demos_ppo.py --env {env_id}"
+    if not os.path.exists(path):
+        raise UserError(f"demo file '{path}' not found; {make}")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+        meta = json.loads(str(data["meta"]))
+    except Exception as e:
+        raise UserError(
+            f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a demo file; {make}"
+        ) from None
+    if meta.get("env_id") != env_id:
+        raise UserError(
+            f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
+            f"{meta.get('env_id')} or a demo file for {env_id}"
+        )
+    return data, meta
+
+
+def make_run_dir(run_name):
+    run_dir = os.path.join("runs", run_name)
+    os.makedirs(run_dir, exist_ok=True)
+    return run_dir
+
+
+def write_results(path, results, t0, args):
+    results.update(wall_time_s=time.time() - t0, cpu_time_s=time.process_time())  # cpu: all threads of this process
+    results.update(command="python " + " ".join(sys.argv), args=vars(args))
+    save_atomic(path, lambda p: open(p, "w").write(json.dumps(results, indent=2)))
+    print(f"results: {path}")
+
+
+def main():
+    env = env_from_argv(sys.argv[1:], Args.env)
+    args = tyro.cli(Args, default=Args(env=env, **env_defaults(env)))
+    silence_settotalmass_warning()
+    # Adam's L2 term drives the weights of dead units geometrically to 0, through float32's denormal range, where CPU
+    # convolutions crawl (the Breakout IDM slowed from 0.12 to 0.5 s per step)
+    torch.set_flush_denormal(True)
+    try:
+        run(args)
+    except UserError as e:
+        sys.exit(f"error: {e}")
 
 
 if __name__ == "__main__":

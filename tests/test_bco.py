@@ -98,9 +98,19 @@ def test_help_shows_the_env_defaults(env, episodes):
         (["--env", "Hopper-v5", "--stage", "4"], "has no stage 4"),
         (["--env", "Walker3d-v9"], "unknown env"),
         (["--env", "Hopper-v5", "--eval-episodes", "0"], "--eval-episodes must be at least 1"),
+        (["--pre-steps", "5"], "--pre-steps must be at least 10, not 5"),
+        (["--idm-steps", "-5"], "--idm-steps must be at least 1, not -5"),
+        (["--bc-steps", "0"], "--bc-steps must be at least 1"),
+        (["--batch-size", "0"], "--batch-size must be at least 1"),
+        (["--iterations", "-1"], "--iterations must be at least 0"),
+        (["--iterations", "2"], "gives no policy steps per round"),  # --alpha 0
+        (["--iterations", "1", "--alpha", "-0.5"], "gives no policy steps"),
+        (["--demos", "TEXT"], "is not a demo file (not an .npz archive)"),
     ],
 )
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
+    (tmp_path / "notes.txt").write_text("a text file, not a demo file\n")
+    args = [str(tmp_path / "notes.txt") if a == "TEXT" else a for a in args]
     result = run_script("bco.py", *args, "--run-name", "bad", cwd=tmp_path)
     assert result.returncode != 0
     lines = [line for line in result.stderr.splitlines() if line.strip()]

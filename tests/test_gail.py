@@ -18,13 +18,12 @@ def test_gail_reward_is_minus_log_one_minus_d_and_stays_finite():
         def forward(self, obs, actions):
             return logits
 
-    reward = gail.gail_reward(Fixed(), None, None)
+    reward = gail.gail_reward(Fixed(), torch.zeros(5, 1), torch.zeros(5, 1))
     np.testing.assert_allclose(reward[1:4].numpy(), -np.log(1 - 1 / (1 + np.exp(-logits[1:4].numpy()))), rtol=1e-5)
     assert torch.isfinite(reward).all() and reward[0] >= 0 and reward[-1] == pytest.approx(40.0)
 
 
-@pytest.mark.parametrize("reg", ["entropy", "gp"])
-def test_discriminator_separates_demos_from_a_random_policy(reg):
+def test_discriminator_separates_demos_from_a_random_policy():
     obs, actions, _ = gail.load_mujoco_demos(HALFCHEETAH, "HalfCheetah-v5", 1)
     env = gail.make_mujoco_env("HalfCheetah-v5")()
     env.action_space.seed(0)
@@ -41,7 +40,6 @@ def test_discriminator_separates_demos_from_a_random_policy(reg):
     torch.manual_seed(0)
     disc = gail.Discriminator(False, obs.shape[1], actions.shape[1], obs.mean(0), obs.std(0) + 1e-6)
     optimizer = torch.optim.Adam(disc.parameters(), lr=3e-4)
-    args = gail.Args(disc_reg=reg)  # default weights: entropy 1e-3, gp 10
     rng = np.random.default_rng(0)
     train_e, test_e = np.split(rng.permutation(len(obs)), [len(obs) // 2])
     train_p, test_p = np.split(rng.permutation(len(random_obs)), [len(random_obs) // 2])
@@ -52,13 +50,13 @@ def test_discriminator_separates_demos_from_a_random_policy(reg):
             optimizer,
             (torch.as_tensor(obs[e]), torch.as_tensor(actions[e])),
             (torch.as_tensor(random_obs[p]), torch.as_tensor(random_act[p])),
-            args,
+            gail.Args().disc_entropy_coef,
         )
     with torch.no_grad():
         acc_e = (disc(torch.as_tensor(obs[test_e]), torch.as_tensor(actions[test_e])) > 0).float().mean().item()
         acc_p = (disc(torch.as_tensor(random_obs[test_p]), torch.as_tensor(random_act[test_p])) < 0).float().mean().item()
     # the worst stage-1 demos come from near-random early checkpoints, so some demo pairs look random;
-    # measured balanced accuracy: entropy 0.92, gp 0.89 (chance 0.5)
+    # measured balanced accuracy 0.92 (chance 0.5)
     assert (acc_e + acc_p) / 2 > 0.85 and min(acc_e, acc_p) > 0.75, (acc_e, acc_p)
 
 
@@ -179,10 +177,26 @@ def test_env_dependent_defaults_are_filled_before_parsing():
         (["--env", "Hopper-v5", "--demos", HALFCHEETAH], "made for HalfCheetah-v5"),
         (["--env", "Hopper-v5", "--stage", "4"], "has no stage 4"),
         (["--env", "Walker3d-v9"], "unknown env"),
+        (["--total-timesteps", "-1"], "--total-timesteps must be at least one rollout"),
+        (["--env", "Hopper-v5", "--num-steps", "0"], "--num-steps must be at least 1, not 0"),
+        (["--num-envs", "-2"], "--num-envs must be at least 1, not -2"),
+        (["--num-minibatches", "0"], "--num-minibatches must be at least 1"),
+        (["--num-minibatches", "4096"], "--num-minibatches must be at most the 2048 steps"),
+        (["--update-epochs", "0"], "--update-epochs must be at least 1"),
+        (["--disc-steps", "-5"], "--disc-steps must be at least 1"),
+        (["--disc-warmup", "0"], "--disc-warmup must be at least 1"),
+        (["--disc-batch-size", "0"], "--disc-batch-size must be at least 1"),
+        (["--eval-episodes", "0"], "--eval-episodes must be at least 1"),
+        (["--save-every", "0"], "--save-every must be at least 1"),
+        (["--demos", "TEXT"], "is not a demo file (not an .npz archive)"),
+        (["--run-name", "gone", "--resume"], "--resume: no run folder"),
     ],
 )
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
-    result = run_script("gail.py", *args, "--run-name", "bad", cwd=tmp_path)
+    (tmp_path / "notes.txt").write_text("a text file, not a demo file\n")
+    args = [str(tmp_path / "notes.txt") if a == "TEXT" else a for a in args]
+    args += [] if "--run-name" in args else ["--run-name", "bad"]
+    result = run_script("gail.py", *args, cwd=tmp_path)
     assert result.returncode != 0
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
