@@ -292,3 +292,41 @@ def test_bad_agc_dataset_is_one_clear_error(tmp_path, case, expected):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
     assert not (tmp_path / "o.npz").exists() and not (tmp_path / "o.npz.tmp").exists()
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--num-steps", "-5"], "--num-steps must be 1 or more, not -5"),
+        (["--num-envs", "0"], "--num-envs must be 1 or more, not 0"),
+        (["--num-minibatches", "0"], "--num-minibatches must be 1 or more, not 0"),
+        (["--num-steps", "8", "--num-minibatches", "9"], "--num-minibatches 9: more than the 8 steps of a batch"),
+        (["--update-epochs", "0"], "--update-epochs must be 1 or more, not 0"),
+        (["--checkpoint-every", "0"], "--checkpoint-every must be 1 or more, not 0"),
+        (["--num-checkpoints", "-1"], "--num-checkpoints must be 1 or more, not -1"),
+        (["--min-demo-steps", "0"], "--min-demo-steps must be 1 or more, not 0"),
+        (["--env", "BreakoutNoFrameskip-v4", "--extrapolation-episodes", "0"], "--extrapolation-episodes must be 1 or more"),
+        (["--env", "BreakoutNoFrameskip-v4", "--save-every", "0"], "--save-every must be 1 or more, not 0"),
+        (["--env", "BreakoutNoFrameskip-v4", "--demo-updates", "0", "5"], "updates count from 1"),
+        (["--env", "BreakoutNoFrameskip-v4", "--rollout-from", "x.pt", "--rollout-episodes", "0"], "--rollout-episodes must"),
+        (["--env", "BreakoutNoFrameskip-v4", "--rollout-from", "text.pt"], "'text.pt' is not a policy checkpoint"),
+        (["--env", "BreakoutNoFrameskip-v4", "--rollout-from", "nope.pt"], "checkpoint 'nope.pt' not found"),
+        (["--rollout-from", "text.pt"], "--rollout-from and --agc-dir are for Atari"),
+        (["--env", "CartPole-v1"], "'CartPole-v1' is neither a MuJoCo nor an Atari env"),
+        (["--out", "folder"], "--out 'folder' is a folder"),
+        (["--resume", "--run-name", "nope"], "--resume: no checkpoint runs/nope/checkpoint.pt"),
+    ],
+)
+def test_bad_counts_and_paths_are_one_line_errors_before_any_output(tmp_path, monkeypatch, args, expected):
+    """Every count and size is checked before a run folder or a demo file exists (sys.exit: exit status 1)."""
+    import gen_demos_ppo
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "text.pt").write_text("not a checkpoint\n")
+    (tmp_path / "folder").mkdir()
+    monkeypatch.setattr(sys, "argv", ["gen_demos_ppo.py", *args])
+    with pytest.raises(SystemExit) as exit_info:
+        gen_demos_ppo.main()
+    message = str(exit_info.value.code)
+    assert message.startswith("error: ") and expected in message and "\n" not in message, message
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["folder", "text.pt"]
