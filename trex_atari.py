@@ -1,12 +1,13 @@
-"""T-REX on Atari (Brown et al. 2019, §5.2; App. D "Atari reward learning details"; App. G attention maps), one
-file: ranked demos -> snippet pairs with the progress prior -> reward net on masked frame stacks -> PPO on
-sigmoid(r_hat) -> evaluation.
+"""T-REX on Atari (Brown et al. 2019, §5.2; App. D "Atari reward learning details"; App. G attention maps), one file:
+ranked demos -> snippet pairs with the progress prior -> reward net on masked frame stacks -> PPO on sigmoid(r_hat) ->
+evaluation.
 
     python trex_atari.py --env BreakoutNoFrameskip-v4
 
-"50M frames" in the paper means 5e7 *agent steps* in the authors' code (2e8 frames); --total-timesteps
-counts agent steps. Demo files come from gen_demos_ppo.py (replay form: actions and reset seeds, frames
-regenerated on load) or hold the frames themselves (your own recordings); both forms are in the README.
+"50M frames" in the paper means 5e7 *agent steps* in the authors' code (2e8 frames); --total-timesteps counts agent
+steps. Demo files come from gen_demos_ppo.py (replay form: actions and reset seeds, frames regenerated on load) or hold
+the frames themselves (your own recordings). benchmarks/atari_ale_vector_env.py runs this script's PPO on ale-py's
+C++ vector env instead, for many cores or a GPU.
 """
 
 import csv
@@ -17,7 +18,7 @@ import random
 import sys
 import time
 from dataclasses import dataclass
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Optional
 
 # The frame resize is two small matmuls per step; OpenBLAS threads waking for each made env steps up to
 # 20x slower when other jobs share the cores. Set before numpy loads.
@@ -35,11 +36,12 @@ import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 import torch.optim as optim  # noqa: E402
 import tyro  # noqa: E402
-from ale_py.vector_env import AtariVectorEnv  # noqa: E402
 from gymnasium.wrappers import FrameStackObservation  # noqa: E402
+from torch.distributions.categorical import Categorical  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
 gym.register_envs(ale_py)
+
 
 EVAL_SEED_OFFSET = 17  # evaluation env seeds: seed * 1000 + EVAL_SEED_OFFSET + episode, apart from training seeds
 REWARD_LOG_EVERY = 1000  # reward-learning Adam steps between its log lines and its resume checkpoints
@@ -60,8 +62,6 @@ MASKS = {
     "MsPacman": (0, 15),
     "VideoPinball": (15, 0),
 }
-FRAME_KEYS = ("frames", "episode_ptr", "episode_return", "episode_name")
-REPLAY_KEYS = ("actions", "episode_ptr", "episode_seed", "episode_return", "episode_name")
 
 
 def shipped_demos(env_id):
@@ -113,9 +113,6 @@ class Args:
     than this is the first part of a longer run's schedule, e.g. 2M steps of the paper's 50M"""
     num_envs: int = 9
     """parallel envs (the authors used 9)"""
-    vector_env: Literal["gymnasium", "ale"] = "gymnasium"
-    """PPO's envs: our gymnasium stack (the authors' Baselines wrappers) or ale-py's C++ AtariVectorEnv, for many
-    cores or a GPU (nearly the same frames; no-op and FIRE starts differ, see AleVectorGames)"""
     num_steps: int = 128
     """steps per env per rollout"""
     learning_rate: float = 2.5e-4
@@ -149,58 +146,704 @@ class Args:
     """use the GPU when there is one"""
 
 
-def env_from_argv(argv, default):
-    """The --env (or --env-id) value on the command line, read before tyro parses the rest."""
-    for i, arg in enumerate(argv):
-        if arg in ("--env", "--env-id") and i + 1 < len(argv):
-            return argv[i + 1]
-        if arg.startswith(("--env=", "--env-id=")):
-            return arg.split("=", 1)[1]
-    return default
+def make_env(env_id, training):
+    """NoopReset(30) -> MaxAndSkip(4) -> [EpisodicLife, RL training only] -> FireReset -> gray 84x84 -> stack of 4,
+    oldest first. No reward clipping: the true score is recorded, and T-REX's PPO never sees the true reward."""
+
+    def thunk():
+        env = gym.make(env_id)  # NoFrameskip-v4: frameskip 1, no sticky actions
+        env = MaxAndSkip(NoopReset(env))
+        if training:
+            env = EpisodicLife(env)
+        if "FIRE" in env.unwrapped.get_action_meanings():
+            env = FireReset(env)
+        return FrameStackObservation(WarpFrame(env), 4)
+
+    return thunk
 
 
-def env_defaults(env_id, enduro_mode=None):
-    """The Args defaults that depend on the env: its shipped demo file, and Enduro mode (on for Enduro only,
-    unless enduro_mode says) with its pair and step counts (paper §5.2 and App. D: 6,000 pairs, 30,000 steps;
-    Enduro 2,000 pairs, 10,000 steps)."""
-    enduro = game_of(env_id) == "Enduro" if enduro_mode is None else enduro_mode
-    return {
-        "demos": shipped_demos(env_id),
-        "enduro_mode": enduro,
-        "num_pairs": 2000 if enduro else 6000,
-        "reward_steps": 10_000 if enduro else 30_000,
-    }
-
-
-def enduro_mode_from_argv(argv):
-    """--enduro-mode (True) or --no-enduro-mode (False) on the command line, the last one wins; None if neither."""
-    flags = [a.replace("_", "-") for a in argv if a.replace("_", "-") in ("--enduro-mode", "--no-enduro-mode")]
-    return flags[-1] == "--enduro-mode" if flags else None
-
-
-def parse_args(argv=None):
-    """Args from the command line, the env-dependent defaults filled in first so that --help shows them."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    env_id = env_from_argv(argv, Args.env)
-    return tyro.cli(Args, args=argv, default=Args(env=env_id, **env_defaults(env_id, enduro_mode_from_argv(argv))))
-
-
-class UserError(Exception):
-    """Bad input: reported as one line, exit status 1."""
-
-
-def save_atomic(path, save_fn):
-    """Write through a temp name so that a killed run never leaves a half-written file."""
-    tmp = path + ".tmp"
-    save_fn(tmp)
-    os.replace(tmp, path)
+def make_vector_env(env_id, num_envs):
+    """PPO's envs. SAME_STEP autoreset: the step that ends an episode returns the reset observation, and the final one
+    in infos["final_obs"], as CleanRL's loop assumes (gymnasium 1.x's default, NEXT_STEP, adds a step that is no
+    transition). Envs in subprocesses pay only when there are cores to spare."""
+    vector_env = gym.vector.AsyncVectorEnv if (os.cpu_count() or 1) > 4 else gym.vector.SyncVectorEnv
+    return vector_env(
+        [make_env(env_id, training=True) for _ in range(num_envs)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
 
 
 def game_of(env_id):
     return env_id.split("NoFrameskip")[0]
 
 
-# ---- Env stack (the Baselines wrappers of the authors' code) ----
+# ---- Demonstrations (paper §5.2 "Demonstrations": 12 PPO checkpoints, one full episode each) ----
+@dataclass
+class Demo:
+    """One full-game episode, kept together with its score and name, so that a ranking can never pair one trajectory
+    with another's return."""
+
+    name: str  # checkpoint name, e.g. "00050"; what a preferences CSV refers to
+    true_return: float
+    frames: np.ndarray  # (T+1, 84, 84) uint8, the newest frame of each observation o_0..o_T
+    extrapolation: bool  # held out: the extrapolation set, never trained on
+
+
+def stack_indices(t):
+    """Frame indices of the 4-stacks at positions t, oldest first; the first frame repeats at the start, as
+    FrameStackObservation pads after reset."""
+    return np.maximum(np.asarray(t)[..., None] + np.arange(-3, 1), 0)
+
+
+def replay_episode(env_id, seed, actions):
+    """Regenerate one episode's frames from its reset seed and actions; returns (frames o_0..o_T, the true reward of
+    each step 1..T); the score is their sum."""
+    env = make_env(env_id, training=False)()
+    obs, _ = env.reset(seed=int(seed))
+    frames, rewards = [obs[-1]], []
+    for action in actions:
+        obs, reward, terminated, truncated, _ = env.step(int(action))
+        frames.append(obs[-1])
+        rewards.append(float(reward))
+        if terminated or truncated:
+            break
+    env.close()
+    return np.asarray(frames), np.asarray(rewards)
+
+
+def replay_all(data, meta, env_id, path):
+    """Frames and per-episode frame offsets of every episode of a replay-form file, each score checked against the file's."""
+    ptr, chunks, frame_ptr = data["episode_ptr"], [], [0]
+    print(f"replaying {len(ptr) - 1} episodes of {path} (cached afterwards) ...", flush=True)
+    for i in range(len(ptr) - 1):
+        frames, rewards = replay_episode(env_id, data["episode_seed"][i], data["actions"][ptr[i] : ptr[i + 1]])
+        if rewards.sum() != data["episode_return"][i] or len(frames) != ptr[i + 1] - ptr[i] + 1:
+            raise UserError(
+                f"replay of episode {data['episode_name'][i]} in '{path}' gave score {rewards.sum():g}, the file says "
+                f"{data['episode_return'][i]:g} (made with ale-py {meta.get('versions', {}).get('ale_py', '?')}, this is "
+                f"ale-py {ale_py.__version__}); regenerate it with gen_demos_ppo.py or use a frames file"
+            )
+        chunks.append(frames)
+        frame_ptr.append(frame_ptr[-1] + len(frames))
+    return np.concatenate(chunks), np.asarray(frame_ptr, np.int64)
+
+
+def load_demos(path, env_id):
+    """The demos of a demo file in either form, sorted worst -> best by true return, then the extrapolation set sorted the
+    same way. Replayed frames are cached beside the file."""
+    data, meta = read_demo_arrays(path, env_id)
+    if "frames" in data:
+        frames, ptr = data["frames"], data["episode_ptr"]
+    else:
+        frames, ptr = cached_replay(path, lambda: replay_all(data, meta, env_id, path))
+    extrapolation = data.get("episode_extrapolation", np.zeros(len(ptr) - 1, bool))
+    demos = [
+        Demo(str(name), float(ret), frames[ptr[i] : ptr[i + 1]], bool(extrapolation[i]))
+        for i, (name, ret) in enumerate(zip(data["episode_name"], data["episode_return"]))
+    ]
+    return sorted(demos, key=lambda d: (d.extrapolation, d.true_return))
+
+
+# ---- Ranking: by true return, or by human preferences (paper §5.3, App. F; read_preferences below) ----
+def ranked_pairs_by_score(demos):
+    """Every (worse, better) pair of demos with different true scores (ties give no label)."""
+    return [(i, j) for i in range(len(demos)) for j in range(len(demos)) if demos[i].true_return < demos[j].true_return]
+
+
+# ---- Snippet pairs (paper §5.2: progress prior; App. D: Enduro's whole down-sampled trajectories) ----
+# A snippet is an index range into one demo's frames: (demo, start, count, stride); stacks never copied.
+def sample_pairs(lengths, ranked_pairs, num_pairs, snippet_len, enduro, rng):
+    """Draw num_pairs snippet pairs from ranked_pairs, a list of (worse, better) demo indices; snippet_len = (min, max).
+    Returns int64 arrays a, b of shape (num_pairs, 4) = (demo, start, count, stride) and labels (1: b better)."""
+    a, b, labels = np.zeros((num_pairs, 4), np.int64), np.zeros((num_pairs, 4), np.int64), np.zeros(num_pairs, np.int64)
+    for k in range(num_pairs):
+        worse, better = ranked_pairs[rng.integers(len(ranked_pairs))]
+        if enduro:
+            stride = rng.integers(3, 7)  # one stride for both, crops 0..5 each
+            start_worse, start_better = rng.integers(0, 6), rng.integers(0, 6)
+            snip_worse = (worse, start_worse, len(range(start_worse, lengths[worse], stride)), stride)
+            snip_better = (better, start_better, len(range(start_better, lengths[better], stride)), stride)
+        else:
+            length = min(rng.integers(*snippet_len), lengths[worse], lengths[better])
+            start_worse = rng.integers(0, min(lengths[worse], lengths[better]) - length + 1)
+            start_better = rng.integers(start_worse, lengths[better] - length + 1)  # progress prior: better starts later
+            count = len(range(0, length, 2))
+            snip_worse, snip_better = (worse, start_worse, count, 2), (better, start_better, count, 2)
+        if rng.random() < 0.5:
+            a[k], b[k], labels[k] = snip_worse, snip_better, 1
+        else:
+            a[k], b[k], labels[k] = snip_better, snip_worse, 0
+    return a, b, labels
+
+
+# ---- Reward net (paper §5.2 "Experimental Setup"; layer names as the authors', so their .params load strictly) ----
+class RewardNet(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.conv1 = nn.Conv2d(4, 16, 7, stride=3)
+        self.conv2 = nn.Conv2d(16, 16, 5, stride=2)
+        self.conv3 = nn.Conv2d(16, 16, 3, stride=1)
+        self.conv4 = nn.Conv2d(16, 16, 3, stride=1)
+        self.fc1 = nn.Linear(784, 64)
+        self.fc2 = nn.Linear(64, 1)
+
+    def forward(self, x):
+        """x: (N, 4, 84, 84) masked stacks in [0, 1] (channels = frames, oldest first); r_hat per stack."""
+        for conv in (self.conv1, self.conv2, self.conv3, self.conv4):
+            x = F.leaky_relu(conv(x))
+        return self.fc2(F.leaky_relu(self.fc1(x.flatten(1)))).squeeze(-1)
+
+
+def preprocess(stacks, mask, device):
+    """uint8 stacks (N, 4, 84, 84) -> float in [0, 1] with the score/lives rows zeroed (paper §5.2, App. D)."""
+    x = torch.as_tensor(stacks, device=device).float().div_(255.0)  # in place: the same values, one pass fewer
+    top, bottom = mask
+    x[:, :, :top] = 0.0
+    if bottom:
+        x[:, :, 84 - bottom :] = 0.0
+    return x
+
+
+def snippet_returns(net, demos_frames, snippets, mask, device):
+    """Predicted return (sum of r_hat) of each snippet, all in one forward pass."""
+    stacks, owner = [], []
+    for k, (demo, start, count, stride) in enumerate(snippets):
+        stacks.append(demos_frames[demo][stack_indices(start + stride * np.arange(count))])
+        owner.append(np.full(count, k))
+    rewards = net(preprocess(np.concatenate(stacks), mask, device))
+    owner = torch.as_tensor(np.concatenate(owner), device=device)
+    return torch.zeros(len(snippets), device=device).index_add(0, owner, rewards)
+
+
+def trex_loss(returns_a, returns_b, labels):
+    """Paper eq. 3 (Bradley-Terry): cross-entropy with the two predicted returns as logits."""
+    return F.cross_entropy(torch.stack([returns_a, returns_b], 1), labels)
+
+
+def pair_accuracy(net, demos_frames, pairs, mask, device, chunk=16):
+    """Share of snippet pairs (a, b, labels) whose better snippet the net predicts the higher return."""
+    a, b, labels = pairs
+    correct = []
+    with torch.no_grad():
+        for s in range(0, len(labels), chunk):
+            returns = snippet_returns(net, demos_frames, np.concatenate([a[s : s + chunk], b[s : s + chunk]]), mask, device)
+            n = len(labels[s : s + chunk])
+            correct.append(((returns[n:] > returns[:n]).long().cpu().numpy() == labels[s : s + chunk]))
+    return float(np.concatenate(correct).mean())
+
+
+# ---- Reward learning (paper §5.2: Adam, one pair per step) ----
+def learn_reward(frames, ranked_pairs, val_pairs, mask, args, device, writer, checkpoint_path):
+    """Train a reward net on args.num_pairs snippet pairs of the demos' frames; returns it and its accuracy on the
+    held-out val_pairs. Every REWARD_LOG_EVERY steps it checkpoints to checkpoint_path, which --resume continues from
+    (Enduro mode's whole trajectories take hours on a CPU)."""
+    lengths, snippet_len = np.array([len(f) for f in frames]), (args.min_snippet_len, args.max_snippet_len)
+    pair_rng = np.random.default_rng([args.seed, 1])
+    train = sample_pairs(lengths, ranked_pairs, args.num_pairs, snippet_len, args.enduro_mode, pair_rng)
+    net = RewardNet().to(device, memory_format=torch.channels_last)  # channels_last: faster convs on a CPU
+    optimizer = optim.Adam(net.parameters(), lr=args.reward_lr)
+    order, rng, first_step = np.array([], np.int64), np.random.default_rng([args.seed, 3]), 1
+    if args.resume and os.path.exists(checkpoint_path):  # resume: the net, its optimizer and the pair order
+        checkpoint = load_checkpoint(checkpoint_path, device, net=net, optimizer=optimizer)
+        order, rng.bit_generator.state, first_step = checkpoint["order"], checkpoint["rng"], checkpoint["step"] + 1
+        print(f"resumed reward learning at step {first_step}")
+    running_loss, running_acc, t0 = 0.0, 0.0, time.time()
+    for step in range(first_step, args.reward_steps + 1):
+        if len(order) < args.reward_batch_size:  # epochs over the pairs, reshuffled each time
+            order = np.concatenate([order, rng.permutation(args.num_pairs)])
+        batch, order = order[: args.reward_batch_size], order[args.reward_batch_size :]
+        returns = snippet_returns(net, frames, np.concatenate([train[0][batch], train[1][batch]]), mask, device)
+        returns_a, returns_b = returns[: len(batch)], returns[len(batch) :]
+        labels = torch.as_tensor(train[2][batch], device=device)
+        loss = trex_loss(returns_a, returns_b, labels)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        running_loss += loss.item()
+        running_acc += ((returns_b > returns_a).long() == labels).float().mean().item()
+        if step % REWARD_LOG_EVERY == 0 or step == args.reward_steps:
+            n = step % REWARD_LOG_EVERY or REWARD_LOG_EVERY
+            writer.add_scalar("losses/reward_loss", running_loss / n, step)
+            writer.add_scalar("reward/train_accuracy", running_acc / n, step)
+            progress = f"loss {running_loss / n:.4f} train acc {running_acc / n:.3f} ({time.time() - t0:.0f} s)"
+            print(f"reward step {step:6d}/{args.reward_steps} {progress}", flush=True)
+            running_loss, running_acc = 0.0, 0.0
+            state = {"order": order, "rng": rng.bit_generator.state, "step": step}
+            save_checkpoint(checkpoint_path, net=net, optimizer=optimizer, **state)  # resume: checkpoint
+    net = net.to(memory_format=torch.contiguous_format)  # as a reloaded reward_model.pt: the same r_hat to the bit
+    val_accuracy = pair_accuracy(net, frames, val_pairs, mask, device)
+    writer.add_scalar("reward/val_accuracy", val_accuracy, args.reward_steps)
+    return net, val_accuracy
+
+
+# ---- Reward evaluation (paper §5.2 "Reward Extrapolation", Fig. 4; App. G attention maps) ----
+def spearman(x, y):
+    def ranks(v):
+        order = np.argsort(v, kind="stable")
+        r = np.empty(len(v))
+        r[order] = np.arange(len(v))
+        for value in np.unique(v):  # ties share their mean rank
+            r[v == value] = r[v == value].mean()
+        return r
+
+    return float(np.corrcoef(ranks(np.asarray(x)), ranks(np.asarray(y)))[0, 1])
+
+
+def pearson(x, y):
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def per_state_rewards(net, frames, mask, device, batch=512):
+    """r_hat of every observation o_0..o_T of one episode."""
+    with torch.no_grad():
+        return np.concatenate(
+            [
+                net(preprocess(frames[stack_indices(np.arange(s, min(s + batch, len(frames))))], mask, device)).cpu().numpy()
+                for s in range(0, len(frames), batch)
+            ]
+        )
+
+
+def evaluate_reward(net, demos, mask, device):
+    """Predicted vs true return of every episode in the demo file, the training demos and the held-out extrapolation set:
+    Pearson and Spearman of the summed r_hat (the paper's predicted return) and of the mean r_hat per state. Returns the
+    metrics and each episode's r_hat per state."""
+    rewards = [per_state_rewards(net, d.frames, mask, device) for d in demos]
+    true, held = np.array([d.true_return for d in demos]), np.array([d.extrapolation for d in demos])
+    # Equal-length snippet pairs fix r_hat only up to a constant c, and c * length enters the sum of an episode: so the
+    # mean r_hat per state is reported too, the one ranking free of c.
+    pred, per_state = np.array([r.sum() for r in rewards]), np.array([r.mean() for r in rewards])
+    metrics = {}
+    for suffix, values in (("", pred), ("_per_state", per_state)):
+        for part, keep in (("all", np.ones_like(held)), ("demos", ~held), ("heldout", held)):
+            enough = keep.sum() > 1  # always so for all and demos
+            metrics[f"pearson_{part}{suffix}"] = pearson(true[keep], values[keep]) if enough else None
+            metrics[f"spearman_{part}{suffix}"] = spearman(true[keep], values[keep]) if enough else None
+    metrics["trajectories"] = [
+        {
+            "name": d.name,
+            "true_return": d.true_return,
+            "predicted_return": float(p),
+            "mean_predicted_reward": float(m),
+            "length": len(d.frames),
+            "demo": not d.extrapolation,
+        }
+        for d, p, m in zip(demos, pred, per_state)
+    ]
+    return metrics, rewards
+
+
+def plot_extrapolation(demos, rewards, metrics, title, train_label):
+    """Fig. 4: predicted vs true return, the predictions rescaled to the true range (left: summed r_hat, as the paper;
+    right: mean r_hat per state)."""
+    true, held = np.array([d.true_return for d in demos]), np.array([d.extrapolation for d in demos])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
+    for ax, values, suffix, label in (
+        (axes[0], np.array([r.sum() for r in rewards]), "", "predicted return (rescaled)"),
+        (axes[1], np.array([r.mean() for r in rewards]), "_per_state", "mean r_hat per state (rescaled)"),
+    ):
+        scaled = (values - values.min()) / (values.max() - values.min() + 1e-12) * (true.max() - true.min()) + true.min()
+        ax.plot([true.min(), true.max()], [true.min(), true.max()], "k--", lw=1, label="perfect")
+        ax.scatter(true[held], scaled[held], c="tab:blue", s=22, label="extrapolation set (held out)")
+        ax.scatter(true[~held], scaled[~held], c="tab:red", s=22, label=f"demos ({train_label})")
+        ax.set_xlabel("ground-truth return")
+        ax.set_ylabel(label)
+        rho = metrics[f"spearman_heldout{suffix}"]
+        ax.set_title(
+            f"{title}: Spearman {metrics[f'spearman_all{suffix}']:.2f}, held out {float('nan') if rho is None else rho:.2f}",
+            fontsize=10,
+        )
+        ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def attention_map(net, stack, mask, device):
+    """App. G: slide a 3x3 zero occluder (stride 1) over each of the 4 frames; accumulate per pixel the
+    change |sigmoid(r_hat(occluded)) - sigmoid(r_hat(stack))|. Returns (4, 84, 84)."""
+    x = preprocess(stack[None], mask, device)[0]
+    heat = torch.zeros(4, 84, 84)
+    positions = [(f, i, j) for f in range(4) for i in range(82) for j in range(82)]
+    with torch.no_grad():
+        base = torch.sigmoid(net(x[None]))[0]
+        for s in range(0, len(positions), 1024):
+            chunk = positions[s : s + 1024]
+            occluded = x.repeat(len(chunk), 1, 1, 1)
+            for n, (f, i, j) in enumerate(chunk):
+                occluded[n, f, i : i + 3, j : j + 3] = 0.0
+            delta = (torch.sigmoid(net(occluded)) - base).abs().cpu()
+            for n, (f, i, j) in enumerate(chunk):
+                heat[f, i : i + 3, j : j + 3] += delta[n]
+    return heat.numpy()
+
+
+def plot_attention(net, demos, rewards, mask, device):
+    """App. G: the attention maps of the demo observations with the highest and the lowest r_hat."""
+    demo_rewards = [(r, d) for r, d in zip(rewards, demos) if not d.extrapolation]
+    best = max(((r.max(), int(r.argmax()), d) for r, d in demo_rewards), key=lambda t: t[0])
+    worst = min(((r.min(), int(r.argmin()), d) for r, d in demo_rewards), key=lambda t: t[0])
+    fig, axes = plt.subplots(2, 4, figsize=(10, 5.4))
+    for row, (value, t, d) in enumerate((best, worst)):
+        stack = d.frames[stack_indices(t)]
+        heat = attention_map(net, stack, mask, device)
+        for f in range(4):
+            axes[row, f].imshow(stack[f], cmap="gray")
+            axes[row, f].imshow(heat[f], cmap="jet", alpha=0.5)
+            axes[row, f].axis("off")
+        axes[row, 0].set_title(
+            f"{'max' if row == 0 else 'min'} r_hat {value:.2f} (demo {d.name}, t={t})", fontsize=9, loc="left"
+        )
+    fig.tight_layout()
+    return fig
+
+
+# ---- PPO on the learned reward sigmoid(r_hat(s_{t+1})) (paper §5.2 "Experimental Setup") ----
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    def __init__(self, envs):
+        super().__init__()
+        self.network = nn.Sequential(
+            layer_init(nn.Conv2d(4, 32, 8, stride=4)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(32, 64, 4, stride=2)),
+            nn.ReLU(),
+            layer_init(nn.Conv2d(64, 64, 3, stride=1)),
+            nn.ReLU(),
+            nn.Flatten(),
+            layer_init(nn.Linear(64 * 7 * 7, 512)),
+            nn.ReLU(),
+        )
+        self.actor = layer_init(nn.Linear(512, envs.single_action_space.n), std=0.01)
+        self.critic = layer_init(nn.Linear(512, 1), std=1)
+
+    def get_value(self, x):
+        return self.critic(self.network(x / 255.0))
+
+    def get_action_and_value(self, x, action=None):
+        hidden = self.network(x / 255.0)
+        logits = self.actor(hidden)
+        probs = Categorical(logits=logits)
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action), probs.entropy(), self.critic(hidden)
+
+
+def rollout_rewards(reward_net, next_frames, mask, device):
+    """r_t = sigmoid(r_hat(masked s_{t+1})) (paper §5.2) for a whole rollout of uint8 stacks (T, N, 4, 84, 84) -> (T, N),
+    REWARD_PASS_BATCH stacks per forward pass instead of one small pass per env step."""
+    with torch.no_grad():
+        flat_frames = next_frames.reshape((-1,) + next_frames.shape[2:])
+        r_hat = torch.cat([reward_net(preprocess(chunk, mask, device)) for chunk in flat_frames.split(REWARD_PASS_BATCH)])
+    return torch.sigmoid(r_hat).view(next_frames.shape[:2])
+
+
+def log_games(writer, game_sums, rewards, game_ends):
+    """Adds each step's learned reward to game_sums (2, N: learned return, length) and logs each game in game_ends
+    ((step, env, true score, global step), in step order) at its end; returns (true score, learned return) of those."""
+    finished = []
+    for step, step_rewards in enumerate(rewards):
+        game_sums += (step_rewards, np.ones(len(step_rewards)))
+        while game_ends and game_ends[0][0] == step:
+            _, i, true_return, end_step = game_ends.pop(0)
+            writer.add_scalar("charts/episodic_return", true_return, end_step)
+            writer.add_scalar("charts/learned_episodic_return", game_sums[0, i], end_step)
+            writer.add_scalar("charts/episodic_length", game_sums[1, i], end_step)
+            finished.append((true_return, game_sums[0, i]))
+            game_sums[:, i] = 0.0
+    return finished
+
+
+def train_ppo(reward_net, mask, args, device, run_dir, writer, make_envs=make_vector_env):
+    """CleanRL's ppo_atari loop, with the env reward replaced by r_t = sigmoid(r_hat(masked s_{t+1})) (paper §5.2)."""
+    args.batch_size = int(args.num_envs * args.num_steps)
+    args.minibatch_size = int(args.batch_size // args.num_minibatches)
+    args.num_iterations = args.total_timesteps // args.batch_size
+    anneal_iterations = (args.anneal_timesteps or args.total_timesteps) // args.batch_size  # Baselines: a schedule's prefix
+
+    # env setup
+    envs = make_envs(args.env, args.num_envs)  # Baselines: the authors' wrappers (make_vector_env), not CleanRL's
+    assert isinstance(envs.single_action_space, gym.spaces.Discrete), "only discrete action space is supported"
+
+    agent = Agent(envs).to(device)
+    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+
+    # ALGO Logic: Storage setup
+    # speed: uint8 frames, a quarter of CleanRL's float32 buffer, the same numbers (the agent divides by 255)
+    obs = torch.zeros((args.num_steps, args.num_envs) + envs.single_observation_space.shape, dtype=torch.uint8).to(device)
+    actions = torch.zeros((args.num_steps, args.num_envs) + envs.single_action_space.shape).to(device)
+    logprobs = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    values = torch.zeros((args.num_steps, args.num_envs)).to(device)
+    next_frames = torch.zeros_like(obs)  # T-REX: s_{t+1} of every step, scored by the reward net after the rollout
+    game_sums = np.zeros((2, args.num_envs))  # log: each env's game so far: its learned return and its length
+
+    # TRY NOT TO MODIFY: start the game
+    checkpoint_path = os.path.join(run_dir, "checkpoint.pt")  # resume: the agent, its optimizer and the RNGs
+    first_iteration, global_step = resume_ppo(checkpoint_path, agent, optimizer) if args.resume else (1, 0)
+    start_time = time.time()
+    # resume: a resumed run starts fresh games (the emulator state is not checkpointed), seeded by its first iteration
+    next_obs, _ = envs.reset(seed=args.seed + first_iteration)
+    next_obs = torch.as_tensor(next_obs).to(device)  # speed: uint8, see obs
+    next_done = torch.zeros(args.num_envs).to(device)
+
+    for iteration in range(first_iteration, args.num_iterations + 1):  # resume: from the checkpoint's iteration
+        # Annealing the rate if instructed to do so.
+        # Baselines: always (CleanRL's anneal_lr), over the whole schedule, and the clip range too (CleanRL: fixed)
+        frac = 1.0 - (iteration - 1.0) / anneal_iterations
+        lrnow = frac * args.learning_rate
+        optimizer.param_groups[0]["lr"] = lrnow
+        clip_coef = frac * args.clip_coef
+
+        game_ends = []  # log: (step, env, true score, global_step) of each game that ended in this rollout
+        for step in range(0, args.num_steps):
+            global_step += args.num_envs
+            obs[step] = next_obs
+            dones[step] = next_done
+
+            # ALGO LOGIC: action logic
+            with torch.no_grad():
+                action, logprob, _, value = agent.get_action_and_value(next_obs)
+                values[step] = value.flatten()
+            actions[step] = action
+            logprobs[step] = logprob
+
+            # TRY NOT TO MODIFY: execute the game and log data.
+            next_obs, _, terminations, truncations, infos = envs.step(action.cpu().numpy())  # T-REX: env reward unused
+            next_done = np.logical_or(terminations, truncations)
+            # T-REX: the reward sees s_{t+1}; for an episode that ended that is its final observation, not the reset one
+            next_frames[step] = torch.as_tensor(next_obs).to(device)
+            if next_done.any():
+                final_frames = np.stack(infos["final_obs"][next_done])
+                next_frames[step, torch.as_tensor(next_done)] = torch.as_tensor(final_frames).to(device)
+            next_obs, next_done = torch.as_tensor(next_obs).to(device), torch.Tensor(next_done).to(device)  # speed: uint8
+
+            # log: EpisodicLife ends an episode at each lost life; a game's true score comes as final_info["game_return"]
+            # when the game really ends (gymnasium 1.x final_info: a dict of arrays, "_<key>" marks the envs)
+            final_info = infos.get("final_info", {})
+            for i in np.flatnonzero(final_info.get("_game_return", [])):
+                game_ends.append((step, i, final_info["game_return"][i], global_step))
+
+        rewards[:] = rollout_rewards(reward_net, next_frames, mask, device)  # T-REX: the learned reward, in one pass
+        finished = log_games(writer, game_sums, rewards.cpu().numpy(), game_ends)  # log: each game's learned return
+
+        # bootstrap value if not done
+        with torch.no_grad():
+            next_value = agent.get_value(next_obs).reshape(1, -1)
+            advantages = torch.zeros_like(rewards).to(device)
+            lastgaelam = 0
+            for t in reversed(range(args.num_steps)):
+                if t == args.num_steps - 1:
+                    nextnonterminal = 1.0 - next_done
+                    nextvalues = next_value
+                else:
+                    nextnonterminal = 1.0 - dones[t + 1]
+                    nextvalues = values[t + 1]
+                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
+                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
+            returns = advantages + values
+
+        # flatten the batch
+        b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
+        b_logprobs = logprobs.reshape(-1)
+        b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
+        b_advantages = advantages.reshape(-1)
+        b_returns = returns.reshape(-1)
+        b_values = values.reshape(-1)
+
+        # Optimizing the policy and value network
+        b_inds = np.arange(args.batch_size)
+        clipfracs = []
+        for epoch in range(args.update_epochs):
+            np.random.shuffle(b_inds)
+            for start in range(0, args.batch_size, args.minibatch_size):
+                end = start + args.minibatch_size
+                mb_inds = b_inds[start:end]
+
+                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb_inds], b_actions.long()[mb_inds])
+                logratio = newlogprob - b_logprobs[mb_inds]
+                ratio = logratio.exp()
+
+                with torch.no_grad():
+                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
+                    old_approx_kl = (-logratio).mean()
+                    approx_kl = ((ratio - 1) - logratio).mean()
+                    clipfracs += [((ratio - 1.0).abs() > clip_coef).float().mean().item()]  # Baselines: annealed clip
+
+                mb_advantages = b_advantages[mb_inds]
+                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)  # Baselines: always
+
+                # Policy loss
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)  # Baselines: annealed clip
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+
+                # Value loss
+                newvalue = newvalue.view(-1)
+                # Baselines: always clipped (CleanRL's clip_vloss), with the annealed clip range
+                v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
+                v_clipped = b_values[mb_inds] + torch.clamp(
+                    newvalue - b_values[mb_inds],
+                    -clip_coef,
+                    clip_coef,
+                )
+                v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
+                v_loss_max = torch.max(v_loss_unclipped, v_loss_clipped)
+                v_loss = 0.5 * v_loss_max.mean()
+
+                entropy_loss = entropy.mean()
+                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                optimizer.step()
+
+        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+
+        # TRY NOT TO MODIFY: record rewards for plotting purposes
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
+        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
+        writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
+        writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
+        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
+        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
+        writer.add_scalar("losses/explained_variance", explained_var, global_step)
+        sps = int((global_step - (first_iteration - 1) * args.batch_size) / (time.time() - start_time))  # resume: this run's
+        writer.add_scalar("charts/SPS", sps, global_step)
+        if finished:  # log: the true score of the games that ended beside their learned return, not CleanRL's SPS line
+            true_r, learned_r = np.mean(finished, 0)
+            print(f"PPO update {iteration:5d}/{args.num_iterations} step {global_step:10,d} SPS {sps:5d} | last games: true "
+                  f"return {true_r:7.1f} learned {learned_r:8.1f}", flush=True)  # fmt: skip
+        if iteration % args.save_every == 0 or iteration == args.num_iterations:  # resume: checkpoint
+            save_ppo_checkpoint(checkpoint_path, agent, optimizer, iteration, global_step)
+
+    envs.close()
+    return agent, global_step
+
+
+# ---- Policy evaluation (paper Table 1: 30 trials; here stochastic full games, no episodic life) ----
+def evaluate_policy(agent, env_id, episodes, seed, device):
+    env = make_env(env_id, training=False)()
+    generator = torch.Generator().manual_seed(seed)
+    returns = []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        done, score = False, 0.0
+        while not done:
+            with torch.no_grad():
+                logits = agent.actor(agent.network(torch.as_tensor(obs[None], device=device) / 255.0)).cpu()
+            obs, reward, terminated, truncated, _ = env.step(
+                int(torch.multinomial(logits.softmax(-1), 1, generator=generator))
+            )
+            score += reward
+            done = terminated or truncated
+        returns.append(score)
+    env.close()
+    return {
+        "episodes": episodes,
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "best_episode": float(np.max(returns)),
+        "returns": [float(r) for r in returns],
+    }
+
+
+def run(args, make_envs=make_vector_env):
+    """The whole experiment: demos and their ranking -> reward learning (or a reward net to reuse) -> reward evaluation
+    -> PPO on the learned reward -> policy evaluation -> runs/<run name>/results.json."""
+    t0, command = time.time(), "python " + " ".join(sys.argv)
+    mask, ranking = MASKS.get(game_of(args.env), (0, 0)), "preferences" if args.preferences else "gt"
+    run_dir = os.path.join("runs", args.run_name or f"{args.env}__trex__{ranking}__{args.seed}__{int(time.time())}")
+    reward_path, reward_checkpoint_path = (os.path.join(run_dir, f) for f in ("reward_model.pt", "reward_checkpoint.pt"))
+    check_args(args, run_dir, reward_path, reward_checkpoint_path)  # input checks, files and resume: below
+
+    demos = load_demos(args.demos, args.env)
+    train_demos = [d for d in demos if not d.extrapolation]
+    ranked_pairs = read_preferences(args.preferences, train_demos) if args.preferences else ranked_pairs_by_score(train_demos)
+    check_ranking(train_demos, ranked_pairs, args.demos)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    reward_source = args.reward_model or (reward_path if args.resume and os.path.exists(reward_path) else None)
+    # a reward net to reuse is loaded (and so checked) before the run folder exists: a bad one leaves no folder behind
+    net = None if reward_source is None else load_reward_model(reward_source, args.env, device)
+    os.makedirs(run_dir, exist_ok=True)
+    scores = np.array([d.true_return for d in train_demos])
+    print(
+        f"{args.env}: {len(train_demos)} demos (scores {scores.min():g}..{scores.max():g}, mean {scores.mean():.1f}), "
+        f"{len(demos) - len(train_demos)} held-out episodes; ranking: {args.preferences or 'true score'}; "
+        f"{'Enduro mode, ' if args.enduro_mode else ''}device {device}"
+    )
+    writer = SummaryWriter(run_dir)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    frames, snippet_len = [d.frames for d in train_demos], (args.min_snippet_len, args.max_snippet_len)
+    lengths, rng = np.array([len(f) for f in frames]), np.random.default_rng([args.seed, 2])
+    val_pairs = sample_pairs(lengths, ranked_pairs, args.num_val_pairs, snippet_len, args.enduro_mode, rng)
+    if net is None:
+        net, val_accuracy = learn_reward(frames, ranked_pairs, val_pairs, mask, args, device, writer, reward_checkpoint_path)
+        save_reward_model(reward_path, net, args.env)
+        os.remove(reward_checkpoint_path)  # resume: from here on a resumed run loads reward_model.pt
+    else:
+        print(f"loaded reward net from {reward_source}")
+        val_accuracy = pair_accuracy(net, frames, val_pairs, mask, device)
+        if reward_source != reward_path:
+            save_reward_model(reward_path, net, args.env)
+    net.eval()
+    metrics, rewards = evaluate_reward(net, demos, mask, device)
+    reward_metrics = {"val_accuracy": val_accuracy, **metrics}
+    save_figure(
+        plot_extrapolation(demos, rewards, reward_metrics, game_of(args.env), ranking), run_dir, "extrapolation", writer, 110
+    )
+    if args.attention_maps:
+        save_figure(plot_attention(net, demos, rewards, mask, device), run_dir, "attention", writer, 100)
+    log_reward_metrics(reward_metrics, writer)
+
+    policy_metrics, total_steps = None, 0
+    if not args.reward_only:
+        net.requires_grad_(False)
+        agent, total_steps = train_ppo(net, mask, args, device, run_dir, writer, make_envs)
+        policy = {"env": args.env, "agent": agent.state_dict(), "obs_rms": None}  # Atari: no observation normalisation
+        save_atomic(os.path.join(run_dir, "policy.pt"), lambda p: torch.save(policy, p))
+        policy_metrics = evaluate_policy(agent, args.env, args.eval_episodes, args.seed * 1000 + EVAL_SEED_OFFSET, device)
+        writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
+        print(
+            f"policy: score {policy_metrics['mean_return']:.1f} +- {policy_metrics['std_return']:.1f} over "
+            f"{args.eval_episodes} games, best {policy_metrics['best_episode']:g} (best demo {scores.max():g})"
+        )
+    results = {
+        "env": args.env,
+        "algo": "trex",
+        "seed": args.seed,
+        "num_demos": len(train_demos),
+        "ranking": ranking,
+        "preferences": args.preferences,
+        "enduro_mode": args.enduro_mode,
+        "mask": list(mask),
+        "demos": {"best_return": float(scores.max()), "mean_return": float(scores.mean())},
+        "reward": reward_metrics,
+        "policy": policy_metrics,
+        "total_timesteps": total_steps,
+        "wall_time_s": time.time() - t0,
+        "cpu_time_s": time.process_time(),  # all threads of this process: the CPU cost, however many runs shared the cores
+        "command": command,
+        "args": vars(args),
+    }
+    save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))
+    writer.close()
+    print(f"results: {os.path.join(run_dir, 'results.json')}")
+
+
+# ---- Atari wrappers: OpenAI Baselines' (CleanRL imports them from stable-baselines3), as the authors' code ----
 class NoopReset(gym.Wrapper):
     """Up to 30 no-ops after reset, drawn from the env's seeded RNG (so a reset seed fixes them)."""
 
@@ -305,105 +948,47 @@ class WarpFrame(gym.ObservationWrapper):
         return np.round(self.rows @ gray @ self.cols).astype(np.uint8)
 
 
-def make_env(env_id, training):
-    """NoopReset(30) -> MaxAndSkip(4) -> [EpisodicLife, RL training only] -> FireReset -> gray 84x84 ->
-    stack of 4, oldest first. No reward clipping: the true score is recorded, and T-REX's PPO never
-    sees the true reward."""
-
-    def thunk():
-        env = gym.make(env_id)  # NoFrameskip-v4: frameskip 1, no sticky actions
-        env = MaxAndSkip(NoopReset(env))
-        if training:
-            env = EpisodicLife(env)
-        if "FIRE" in env.unwrapped.get_action_meanings():
-            env = FireReset(env)
-        return FrameStackObservation(WarpFrame(env), 4)
-
-    return thunk
+# ---- input checks, files and resume ----
+class UserError(Exception):
+    """Bad input: reported as one line, exit status 1."""
 
 
-class AleVectorGames(gym.vector.VectorWrapper):
-    """--vector-env ale: ale-py's C++ AtariVectorEnv (its own threads), reporting like our stack: a lost life ends the
-    learner's episode and the game goes on; each finished game's true score comes as final_info["game_return"].
-    Differences from our stack (benchmarks/atari_ppo_sps.py measures them): gray before the max-pool, so pixels that
-    change between a step's last two frames can differ; no-op starts from ale-py's RNG; FIRE pressed once at a game's
-    start and not after a lost life; stacks zero-padded after a reset."""
-
-    @staticmethod
-    def rom_name(env_id):
-        return "".join("_" + c.lower() if c.isupper() else c for c in game_of(env_id)).lstrip("_")  # space_invaders
-
-    def __init__(self, env_id, num_envs):
-        super().__init__(
-            AtariVectorEnv(
-                self.rom_name(env_id),
-                num_envs,
-                num_threads=min(num_envs, os.cpu_count() or 1),
-                autoreset_mode="SameStep",
-                noop_max=30,
-                life_loss_info=True,
-                reward_clipping=False,
-                repeat_action_probability=0.0,
-            )
+def check_args(args, run_dir, reward_path, reward_checkpoint_path):
+    """Settings and the run folder, checked before anything is read or written."""
+    if args.env not in gym.registry or "ale_py" not in str(gym.spec(args.env).entry_point):
+        what = "is not an Atari env" if args.env in gym.registry else "is an unknown env"
+        raise UserError(f"'{args.env}' {what}; trex_atari.py runs <Game>NoFrameskip-v4 ids (trex_mujoco.py runs MuJoCo)")
+    if game_of(args.env) not in MASKS:
+        masks = ", ".join(MASKS)
+        print(
+            f"warning: no score mask for {game_of(args.env)} (masks exist for {masks}); the reward net sees the whole screen",
+            file=sys.stderr,
         )
-        self.lives, self.game_return = np.zeros(num_envs, np.int64), np.zeros(num_envs)
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        self.lives, self.game_return[:] = info["lives"].copy(), 0.0
-        return obs, info
-
-    def step(self, actions):
-        obs, reward, terminations, truncations, info = self.env.step(actions)
-        self.game_return += reward
-        life_lost = terminations & (info["lives"] < self.lives)  # the game goes on: obs is the true next state
-        game_over = (terminations | truncations) & ~life_lost
-        if life_lost.any():  # ale-py's final_obs is meant for resets
-            info["final_obs"] = np.where(life_lost[:, None, None, None], obs, info["final_obs"])
-        if game_over.any():
-            info["final_info"] = {"game_return": self.game_return.copy(), "_game_return": game_over}
-        self.game_return[game_over] = 0.0
-        self.lives = info["lives"].copy()
-        return obs, reward, terminations, truncations, info
-
-
-# ---- Demonstrations (paper §5.2 "Demonstrations": 12 PPO checkpoints, one full episode each) ----
-@dataclass
-class Demo:
-    """One full-game episode, kept together with its score and name, so that a ranking can never pair one
-    trajectory with another's return."""
-
-    name: str  # checkpoint name, e.g. "00050"; what a preferences CSV refers to
-    true_return: float
-    frames: np.ndarray  # (T+1, 84, 84) uint8, the newest frame of each observation o_0..o_T
-    extrapolation: bool  # held out: the extrapolation set, never trained on
+    counts = "num_pairs num_val_pairs min_snippet_len reward_steps reward_batch_size total_timesteps num_envs num_steps"
+    for name in counts.split() + ["num_minibatches", "update_epochs", "eval_episodes", "save_every"]:
+        if getattr(args, name) < 1:
+            raise UserError(f"--{name.replace('_', '-')} is {getattr(args, name)}; it is a count, pass 1 or more")
+    if args.max_snippet_len <= args.min_snippet_len:
+        raise UserError("need 1 <= --min-snippet-len < --max-snippet-len")
+    rollout = args.num_envs * args.num_steps
+    if args.total_timesteps < rollout or args.num_minibatches > rollout:
+        raise UserError(
+            f"one PPO update is --num-envs x --num-steps = {rollout} agent steps: pass --total-timesteps at least that and "
+            f"--num-minibatches at most that (got {args.total_timesteps} and {args.num_minibatches})"
+        )
+    if args.anneal_timesteps is not None and args.anneal_timesteps < args.total_timesteps:
+        raise UserError(
+            f"--anneal-timesteps {args.anneal_timesteps} is below --total-timesteps {args.total_timesteps}: the learning "
+            "rate would turn negative; anneal over at least the whole run"
+        )
+    if args.resume and not os.path.isdir(run_dir):
+        raise UserError(f"--resume: no run folder {run_dir}; pass the --run-name of the run to continue")
+    if not args.resume and (os.path.exists(reward_path) or os.path.exists(reward_checkpoint_path)):
+        raise UserError(f"{run_dir} already holds a run; pass --resume to continue it, or another --run-name")
 
 
-def stack_indices(t):
-    """Frame indices of the 4-stacks at positions t, oldest first; the first frame repeats at the start,
-    as FrameStackObservation pads after reset."""
-    return np.maximum(np.asarray(t)[..., None] + np.arange(-3, 1), 0)
-
-
-def replay_episode(env_id, seed, actions):
-    """Regenerate one episode's frames from its reset seed and actions; returns (frames o_0..o_T, the true reward of
-    each step 1..T); the score is their sum."""
-    env = make_env(env_id, training=False)()
-    obs, _ = env.reset(seed=int(seed))
-    frames, rewards = [obs[-1]], []
-    for action in actions:
-        obs, reward, terminated, truncated, _ = env.step(int(action))
-        frames.append(obs[-1])
-        rewards.append(float(reward))
-        if terminated or truncated:
-            break
-    env.close()
-    return np.asarray(frames), np.asarray(rewards)
-
-
-def load_demos(path, env_id):
-    """Read a demo file in either form; list of Demo, the demos sorted worst -> best by true return, then
-    the extrapolation set sorted the same way. Replayed frames are cached beside the file."""
+def read_demo_arrays(path, env_id):
+    """The arrays and the meta dict of a demo file in either form, checked."""
     make = f"make one with: python gen_demos_ppo.py --env {env_id}"
     if not os.path.exists(path):
         raise UserError(f"demo file '{path}' not found; {make}")
@@ -411,40 +996,24 @@ def load_demos(path, env_id):
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
         meta = json.loads(str(data["meta"])) if "meta" in data else {}
-    except Exception as e:
-        raise UserError(
-            f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a demo file; {make}"
-        ) from None
-    required = FRAME_KEYS if "frames" in data else REPLAY_KEYS
-    missing = [k for k in required if k not in data]
+    except Exception as e:  # numpy's own message may suggest allow_pickle=True, which a demo file never needs
+        raise UserError(f"'{path}' is not a demo file (cannot read it as .npz: {type(e).__name__}); {make}") from None
+    required = ("frames",) if "frames" in data else ("actions", "episode_seed")
+    missing = [k for k in (*required, "episode_ptr", "episode_return", "episode_name") if k not in data]
     if missing:
         raise UserError(f"'{path}' is not an Atari demo file (missing {', '.join(missing)}); {make}")
     if meta.get("env_id") != env_id:
-        raise UserError(
-            f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
-            f"{meta.get('env_id')} or a demo file for {env_id}"
-        )
-    if "frames" in data:
-        frames, ptr = data["frames"], data["episode_ptr"]
-        if frames.dtype != np.uint8 or frames.shape[1:] != (84, 84):
-            raise UserError(
-                f"'{path}': frames must be uint8 (N, 84, 84) preprocessed frames, got {frames.dtype} {frames.shape}"
-            )
-    else:
-        frames, ptr = cached_replay(data, meta, env_id, path)
-    extrapolation = data.get("episode_extrapolation", np.zeros(len(ptr) - 1, bool))
-    demos = [
-        Demo(str(name), float(ret), frames[ptr[i] : ptr[i + 1]], bool(extrapolation[i]))
-        for i, (name, ret) in enumerate(zip(data["episode_name"], data["episode_return"]))
-    ]
-    return sorted([d for d in demos if not d.extrapolation], key=lambda d: d.true_return) + sorted(
-        [d for d in demos if d.extrapolation], key=lambda d: d.true_return
-    )
+        env = meta.get("env_id")
+        raise UserError(f"demo file '{path}' was made for {env}, not {env_id}; pass --env {env} or a demo file for {env_id}")
+    if "frames" in data and (data["frames"].dtype != np.uint8 or data["frames"].shape[1:] != (84, 84)):
+        got = f"{data['frames'].dtype} {data['frames'].shape}"
+        raise UserError(f"'{path}': frames must be uint8 (N, 84, 84) preprocessed frames, got {got}")
+    return data, meta
 
 
-def cached_replay(data, meta, env_id, path):
-    """Frames and per-episode frame offsets of a replay-form file, from <file>.frames.npz when that
-    cache was made from the same file, else by replaying (and then caching)."""
+def cached_replay(path, replay):
+    """Frames and per-episode frame offsets of a replay-form demo file: from the cache <file>.frames.npz when it was made
+    from this very file (the same SHA-1), else from replay(), then cached (written atomically; a note if it cannot be)."""
     with open(path, "rb") as f:
         digest = hashlib.sha1(f.read()).hexdigest()
     cache = os.path.splitext(path)[0] + ".frames.npz"
@@ -452,7 +1021,7 @@ def cached_replay(data, meta, env_id, path):
         with np.load(cache, allow_pickle=False) as f:
             if str(f["source_sha1"]) == digest:
                 return f["frames"], f["frame_ptr"]
-    frames, frame_ptr = replay_all(data, meta, env_id, path)
+    frames, frame_ptr = replay()
 
     def write(p):
         with open(p, "wb") as f:
@@ -462,197 +1031,53 @@ def cached_replay(data, meta, env_id, path):
         save_atomic(cache, write)
     except OSError as e:
         print(f"note: could not cache the replayed frames at {cache} ({e})")
+        if os.path.exists(cache + ".tmp"):
+            os.remove(cache + ".tmp")
     return frames, frame_ptr
 
 
-def replay_all(data, meta, env_id, path):
-    """Replay every episode of a replay-form file and check its score against the recorded one."""
-    ptr, chunks, frame_ptr = data["episode_ptr"], [], [0]
-    print(f"replaying {len(ptr) - 1} episodes of {path} (cached afterwards) ...", flush=True)
-    for i in range(len(ptr) - 1):
-        frames, rewards = replay_episode(env_id, data["episode_seed"][i], data["actions"][ptr[i] : ptr[i + 1]])
-        score = rewards.sum()
-        if score != data["episode_return"][i] or len(frames) != ptr[i + 1] - ptr[i] + 1:
-            made_with = meta.get("versions", {}).get("ale_py", "?")
-            raise UserError(
-                f"replay of episode {data['episode_name'][i]} in '{path}' gave score {score:g}, the file "
-                f"says {data['episode_return'][i]:g} (made with ale-py {made_with}, this is ale-py "
-                f"{ale_py.__version__}); regenerate it with gen_demos_ppo.py or use a frames file"
-            )
-        chunks.append(frames)
-        frame_ptr.append(frame_ptr[-1] + len(frames))
-    return np.concatenate(chunks), np.asarray(frame_ptr, np.int64)
-
-
 def read_preferences(path, demos):
-    """CSV of pairwise labels, the form of the authors' human_rankings.csv (paper App. F, "Human rankings"):
-    columns A,B,label[,scoreA,scoreB]; A, B name demos; label 1 = B preferred, 0 = A. A UTF-8 BOM is accepted.
-    Returns a list of (worse, better) demo indices."""
+    """CSV of pairwise labels, the form of the authors' human_rankings.csv (paper App. F): columns A,B,label[,scoreA,
+    scoreB]; A, B name demos; label 1 = B preferred, 0 = A; a UTF-8 BOM is accepted. Returns (worse, better) demo
+    indices. Where the CSV carries scoreA/scoreB, they must be the scores of the demos of those names."""
     index = {d.name: i for i, d in enumerate(demos) if not d.extrapolation}
     if not os.path.exists(path):
         raise UserError(f"preferences file '{path}' not found")
-    pairs = []
     with open(path, newline="", encoding="utf-8-sig") as f:  # utf-8-sig: spreadsheet programs write a BOM
         rows = list(csv.reader(f))
-    if not rows or [c.strip() for c in rows[0][:3]] != ["A", "B", "label"]:
+    header = [c.strip() for c in rows[0]] if rows else []
+    if header[:3] != ["A", "B", "label"]:
         raise UserError(f"'{path}' line 1: expected a header starting A,B,label")
-    for line, row in enumerate(rows[1:], start=2):
+    pairs, scored = [], header[3:5] == ["scoreA", "scoreB"]
+    for line, row in enumerate(([c.strip() for c in row] for row in rows[1:]), start=2):
         if not row:
             continue
-        if len(row) < 3 or row[2].strip() not in ("0", "1"):
+        if len(row) < 3 or row[2] not in ("0", "1"):
             raise UserError(f"'{path}' line {line}: expected A,B,label with label 0 or 1, got {','.join(row)}")
-        a, b = row[0].strip(), row[1].strip()
-        for name in (a, b):
-            if name not in index:
+        unknown = [n for n in row[:2] if n not in index]
+        if unknown:
+            raise UserError(
+                f"'{path}' line {line}: demo '{unknown[0]}' is not in the demo file (its demos: {', '.join(sorted(index))})"
+            )
+        for name, said in zip(row[:2], row[3:5] if scored else []):
+            ours = demos[index[name]].true_return
+            if said and float(said) != ours:
                 raise UserError(
-                    f"'{path}' line {line}: demo '{name}' is not in the demo file (its demos: {', '.join(sorted(index))})"
+                    f"'{path}' line {line}: demo {name} scored {float(said):g} by the CSV but {ours:g} in the demo file: the "
+                    "labels describe other trajectories of the same names; label this file's demos"
                 )
-        pairs.append((index[a], index[b]) if row[2].strip() == "1" else (index[b], index[a]))
+        a, b = index[row[0]], index[row[1]]
+        pairs.append((a, b) if row[2] == "1" else (b, a))
     if not pairs:
         raise UserError(f"'{path}' holds no labelled pairs")
     return pairs
 
 
-# ---- Snippet pairs (paper §5.2: progress prior; App. D: Enduro's whole down-sampled trajectories) ----
-# A snippet is an index range into one demo's frames: (demo, start, count, stride); stacks never copied.
-def ranked_pairs_by_score(demos):
-    """Every (worse, better) pair of demos with different true scores (ties give no label)."""
-    return [(i, j) for i in range(len(demos)) for j in range(len(demos)) if demos[i].true_return < demos[j].true_return]
-
-
-def sample_pairs(lengths, ranked_pairs, num_pairs, args, enduro, rng):
-    """Draw num_pairs snippet pairs from ranked_pairs, a list of (worse, better) demo indices. Returns
-    int64 arrays a, b of shape (num_pairs, 4) = (demo, start, count, stride) and labels (1: b better)."""
-    a, b, labels = np.zeros((num_pairs, 4), np.int64), np.zeros((num_pairs, 4), np.int64), np.zeros(num_pairs, np.int64)
-    for k in range(num_pairs):
-        worse, better = ranked_pairs[rng.integers(len(ranked_pairs))]
-        if enduro:
-            stride = rng.integers(3, 7)  # one stride for both, crops 0..5 each
-            snip_w = (worse, rng.integers(0, 6), stride)
-            snip_b = (better, rng.integers(0, 6), stride)
-            snip_w = (*snip_w[:2], len(range(snip_w[1], lengths[worse], stride)), stride)
-            snip_b = (*snip_b[:2], len(range(snip_b[1], lengths[better], stride)), stride)
-        else:
-            length = min(rng.integers(args.min_snippet_len, args.max_snippet_len), lengths[worse], lengths[better])
-            start_w = rng.integers(0, min(lengths[worse], lengths[better]) - length + 1)
-            start_b = rng.integers(start_w, lengths[better] - length + 1)  # progress prior: better starts later
-            count = len(range(0, length, 2))
-            snip_w, snip_b = (worse, start_w, count, 2), (better, start_b, count, 2)
-        if rng.random() < 0.5:
-            a[k], b[k], labels[k] = snip_w, snip_b, 1
-        else:
-            a[k], b[k], labels[k] = snip_b, snip_w, 0
-    return a, b, labels
-
-
-# ---- Reward net (paper §5.2 "Experimental Setup"; layer names as the authors', so their .params load strictly) ----
-class RewardNet(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.conv1 = nn.Conv2d(4, 16, 7, stride=3)
-        self.conv2 = nn.Conv2d(16, 16, 5, stride=2)
-        self.conv3 = nn.Conv2d(16, 16, 3, stride=1)
-        self.conv4 = nn.Conv2d(16, 16, 3, stride=1)
-        self.fc1 = nn.Linear(784, 64)
-        self.fc2 = nn.Linear(64, 1)
-
-    def forward(self, x):
-        """x: (N, 4, 84, 84) masked stacks in [0, 1] (channels = frames, oldest first); r_hat per stack."""
-        for conv in (self.conv1, self.conv2, self.conv3, self.conv4):
-            x = F.leaky_relu(conv(x))
-        return self.fc2(F.leaky_relu(self.fc1(x.flatten(1)))).squeeze(-1)
-
-
-def preprocess(stacks, mask, device):
-    """uint8 stacks (N, 4, 84, 84) -> float in [0, 1] with the score/lives rows zeroed (paper §5.2, App. D)."""
-    x = torch.as_tensor(stacks, device=device).float().div_(255.0)  # in place: the same values, one pass fewer
-    top, bottom = mask
-    x[:, :, :top] = 0.0
-    if bottom:
-        x[:, :, 84 - bottom :] = 0.0
-    return x
-
-
-def snippet_returns(net, demos_frames, snippets, mask, device):
-    """Predicted return (sum of r_hat) of each snippet, all in one forward pass."""
-    stacks, owner = [], []
-    for k, (demo, start, count, stride) in enumerate(snippets):
-        stacks.append(demos_frames[demo][stack_indices(start + stride * np.arange(count))])
-        owner.append(np.full(count, k))
-    rewards = net(preprocess(np.concatenate(stacks), mask, device))
-    owner = torch.as_tensor(np.concatenate(owner), device=device)
-    return torch.zeros(len(snippets), device=device).index_add(0, owner, rewards)
-
-
-def trex_loss(returns_a, returns_b, labels):
-    """Paper eq. 3 (Bradley-Terry): cross-entropy with the two predicted returns as logits."""
-    return F.cross_entropy(torch.stack([returns_a, returns_b], 1), labels)
-
-
-def pair_accuracy(net, demos_frames, pairs, mask, device, chunk=16):
-    a, b, labels = pairs
-    correct = []
-    with torch.no_grad():
-        for s in range(0, len(labels), chunk):
-            returns = snippet_returns(net, demos_frames, np.concatenate([a[s : s + chunk], b[s : s + chunk]]), mask, device)
-            n = len(labels[s : s + chunk])
-            correct.append(((returns[n:] > returns[:n]).long().cpu().numpy() == labels[s : s + chunk]))
-    return float(np.concatenate(correct).mean())
-
-
-def learn_reward(train_demos, ranked_pairs, val_pairs, args, mask, enduro, device, writer, checkpoint_path):
-    """Train a reward net on args.num_pairs snippet pairs; returns it and its accuracy on the held-out val_pairs.
-    Every REWARD_LOG_EVERY steps it checkpoints to checkpoint_path, which --resume continues from (Enduro mode's
-    whole trajectories take hours on a CPU)."""
-    frames = [d.frames for d in train_demos]
-    lengths = np.array([len(f) for f in frames])
-    train = sample_pairs(lengths, ranked_pairs, args.num_pairs, args, enduro, np.random.default_rng([args.seed, 1]))
-    net = RewardNet().to(device, memory_format=torch.channels_last)  # channels_last: faster convs on a CPU
-    optimizer = optim.Adam(net.parameters(), lr=args.reward_lr)
-    order, rng = np.array([], np.int64), np.random.default_rng([args.seed, 3])
-    first_step = 1
-    if args.resume and os.path.exists(checkpoint_path):  # resume: the net, its optimizer and the pair order
-        checkpoint = torch.load(checkpoint_path, map_location=device, weights_only=False)
-        net.load_state_dict(checkpoint["net"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        order, rng.bit_generator.state, first_step = checkpoint["order"], checkpoint["rng"], checkpoint["step"] + 1
-        print(f"resumed reward learning at step {first_step}")
-    running_loss, running_acc, t0 = 0.0, 0.0, time.time()
-    for step in range(first_step, args.reward_steps + 1):
-        if len(order) < args.reward_batch_size:  # epochs over the pairs, reshuffled each time
-            order = np.concatenate([order, rng.permutation(args.num_pairs)])
-        batch, order = order[: args.reward_batch_size], order[args.reward_batch_size :]
-        returns = snippet_returns(net, frames, np.concatenate([train[0][batch], train[1][batch]]), mask, device)
-        returns_a, returns_b = returns[: len(batch)], returns[len(batch) :]
-        labels = torch.as_tensor(train[2][batch], device=device)
-        loss = trex_loss(returns_a, returns_b, labels)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        running_loss += loss.item()
-        running_acc += ((returns_b > returns_a).long() == labels).float().mean().item()
-        if step % REWARD_LOG_EVERY == 0 or step == args.reward_steps:
-            n = step % REWARD_LOG_EVERY or REWARD_LOG_EVERY
-            writer.add_scalar("losses/reward_loss", running_loss / n, step)
-            writer.add_scalar("reward/train_accuracy", running_acc / n, step)
-            print(
-                f"reward step {step:6d}/{args.reward_steps} loss {running_loss / n:.4f} train acc {running_acc / n:.3f} "
-                f"({time.time() - t0:.0f} s)",
-                flush=True,
-            )
-            running_loss, running_acc = 0.0, 0.0
-            state = {
-                "net": net.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "order": order,
-                "rng": rng.bit_generator.state,
-                "step": step,
-            }
-            save_atomic(checkpoint_path, lambda p: torch.save(state, p))  # resume: checkpoint
-    net = net.to(memory_format=torch.contiguous_format)  # as a reloaded reward_model.pt: the same r_hat to the bit
-    val_accuracy = pair_accuracy(net, frames, val_pairs, mask, device)
-    writer.add_scalar("reward/val_accuracy", val_accuracy, args.reward_steps)
-    return net, val_accuracy
+def check_ranking(train_demos, ranked_pairs, path):
+    if len(train_demos) < 2:
+        raise UserError(f"need at least 2 demos, but '{path}' holds {len(train_demos)}")
+    if not ranked_pairs:
+        raise UserError(f"all demos in '{path}' have the same score; nothing to rank")
 
 
 def save_reward_model(path, net, env_id):
@@ -663,589 +1088,106 @@ def load_reward_model(path, env_id, device):
     """A run's reward_model.pt, or a bare state_dict such as the authors' .params files; strict."""
     if not os.path.exists(path):
         raise UserError(f"reward model '{path}' not found; train one with: python trex_atari.py --env {env_id} --reward-only")
+    net = RewardNet()
     try:
         saved = torch.load(path, map_location="cpu", weights_only=True)
-        state = saved["state_dict"] if "state_dict" in saved else saved
-        if "env" in saved and saved["env"] != env_id:
-            raise UserError(f"reward model '{path}' was learned for {saved['env']}, not {env_id}")
-        net = RewardNet()
-        net.load_state_dict(state, strict=True)
-    except UserError:
-        raise
+        net.load_state_dict(saved.get("state_dict", saved), strict=True)
     except Exception as e:
         raise UserError(
-            f"cannot load reward model '{path}' ({type(e).__name__}); it must be a trex_atari.py "
-            f"reward_model.pt or a state_dict with layers conv1..conv4, fc1, fc2"
+            f"cannot load reward model '{path}' ({type(e).__name__}); it must be a trex_atari.py reward_model.pt or a "
+            "state_dict with layers conv1..conv4, fc1, fc2"
         ) from None
+    if saved.get("env", env_id) != env_id:
+        raise UserError(f"reward model '{path}' was learned for {saved['env']}, not {env_id}")
     return net.to(device)
 
 
-# ---- Reward evaluation (paper §5.2 "Reward Extrapolation", Fig. 4; App. G attention maps) ----
-def spearman(x, y):
-    def ranks(v):
-        order = np.argsort(v, kind="stable")
-        r = np.empty(len(v))
-        r[order] = np.arange(len(v))
-        for value in np.unique(v):  # ties share their mean rank
-            r[v == value] = r[v == value].mean()
-        return r
-
-    return float(np.corrcoef(ranks(np.asarray(x)), ranks(np.asarray(y)))[0, 1])
+def save_checkpoint(path, **state):
+    """Modules and optimizers (their state_dicts) and plain values, in one atomically written file."""
+    state = {k: v.state_dict() if hasattr(v, "state_dict") else v for k, v in state.items()}
+    save_atomic(path, lambda p: torch.save(state, p))
 
 
-def pearson(x, y):
-    return float(np.corrcoef(x, y)[0, 1])
+def load_checkpoint(path, device, **modules):
+    """Loads the modules' and optimizers' states from a save_checkpoint file; returns the whole checkpoint."""
+    checkpoint = torch.load(path, map_location=device, weights_only=False)
+    for k, module in modules.items():
+        module.load_state_dict(checkpoint[k])
+    return checkpoint
 
 
-def per_state_rewards(net, frames, mask, device, batch=512):
-    """r_hat of every observation o_0..o_T of one episode."""
-    with torch.no_grad():
-        return np.concatenate(
-            [
-                net(preprocess(frames[stack_indices(np.arange(s, min(s + batch, len(frames))))], mask, device)).cpu().numpy()
-                for s in range(0, len(frames), batch)
-            ]
-        )
+def save_ppo_checkpoint(path, agent, optimizer, iteration, global_step):
+    rngs = {"torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state()}
+    save_checkpoint(path, agent=agent, optimizer=optimizer, iteration=iteration, global_step=global_step, **rngs)
 
 
-def attention_map(net, stack, mask, device):
-    """App. G: slide a 3x3 zero occluder (stride 1) over each of the 4 frames; accumulate per pixel the
-    change |sigmoid(r_hat(occluded)) - sigmoid(r_hat(stack))|. Returns (4, 84, 84)."""
-    x = preprocess(stack[None], mask, device)[0]
-    heat = torch.zeros(4, 84, 84)
-    positions = [(f, i, j) for f in range(4) for i in range(82) for j in range(82)]
-    with torch.no_grad():
-        base = torch.sigmoid(net(x[None]))[0]
-        for s in range(0, len(positions), 1024):
-            chunk = positions[s : s + 1024]
-            occluded = x.repeat(len(chunk), 1, 1, 1)
-            for n, (f, i, j) in enumerate(chunk):
-                occluded[n, f, i : i + 3, j : j + 3] = 0.0
-            delta = (torch.sigmoid(net(occluded)) - base).abs().cpu()
-            for n, (f, i, j) in enumerate(chunk):
-                heat[f, i : i + 3, j : j + 3] += delta[n]
-    return heat.numpy()
+def resume_ppo(path, agent, optimizer):
+    """The agent, its optimizer and the RNGs from a PPO checkpoint, if there is one; returns (first iteration, step)."""
+    if not os.path.exists(path):
+        return 1, 0
+    checkpoint = load_checkpoint(path, "cpu", agent=agent, optimizer=optimizer)
+    torch.set_rng_state(checkpoint["torch_rng"])
+    np.random.set_state(checkpoint["numpy_rng"])
+    print(f"resumed PPO at update {checkpoint['iteration'] + 1} (step {checkpoint['global_step']:,})")
+    return checkpoint["iteration"] + 1, checkpoint["global_step"]
 
 
-def evaluate_reward(net, demos, val_accuracy, mask, device, run_dir, writer, env_id, train_label, attention):
-    """Predicted vs true return of every episode in the demo file: the training demos and the held-out
-    extrapolation set. The plot rescales predictions to the true range, as Fig. 4 (left: summed r_hat,
-    as the paper; right: mean r_hat per state)."""
-    rewards = [per_state_rewards(net, d.frames, mask, device) for d in demos]
-    true = np.array([d.true_return for d in demos])
-    pred = np.array([r.sum() for r in rewards])
-    # Equal-length snippet pairs fix r_hat only up to a constant c, and c * length enters the sum of an
-    # episode: so the mean r_hat per state is reported too, the one ranking free of c.
-    per_state = np.array([r.mean() for r in rewards])
-    demo_mask = np.array([not d.extrapolation for d in demos])
-    held = ~demo_mask
-    metrics = {"val_accuracy": val_accuracy}
-    for suffix, values in (("", pred), ("_per_state", per_state)):
-        metrics.update(
-            {
-                f"pearson_all{suffix}": pearson(true, values),
-                f"spearman_all{suffix}": spearman(true, values),
-                f"pearson_demos{suffix}": pearson(true[demo_mask], values[demo_mask]),
-                f"spearman_demos{suffix}": spearman(true[demo_mask], values[demo_mask]),
-                f"pearson_heldout{suffix}": pearson(true[held], values[held]) if held.sum() > 1 else None,
-                f"spearman_heldout{suffix}": spearman(true[held], values[held]) if held.sum() > 1 else None,
-            }
-        )
-    metrics["trajectories"] = [
-        {
-            "name": d.name,
-            "true_return": d.true_return,
-            "predicted_return": float(p),
-            "mean_predicted_reward": float(m),
-            "length": len(d.frames),
-            "demo": not d.extrapolation,
-        }
-        for d, p, m in zip(demos, pred, per_state)
-    ]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
-    for ax, values, suffix, label in (
-        (axes[0], pred, "", "predicted return (rescaled)"),
-        (axes[1], per_state, "_per_state", "mean r_hat per state (rescaled)"),
-    ):
-        scaled = (values - values.min()) / (values.max() - values.min() + 1e-12) * (true.max() - true.min()) + true.min()
-        ax.plot([true.min(), true.max()], [true.min(), true.max()], "k--", lw=1, label="perfect")
-        ax.scatter(true[held], scaled[held], c="tab:blue", s=22, label="extrapolation set (held out)")
-        ax.scatter(true[demo_mask], scaled[demo_mask], c="tab:red", s=22, label=f"demos ({train_label})")
-        ax.set_xlabel("ground-truth return")
-        ax.set_ylabel(label)
-        rho = metrics[f"spearman_heldout{suffix}"]
-        ax.set_title(
-            f"{game_of(env_id)}: Spearman {metrics[f'spearman_all{suffix}']:.2f}, held out "
-            f"{float('nan') if rho is None else rho:.2f}",
-            fontsize=10,
-        )
-        ax.legend(loc="upper left", fontsize=8)
-    fig.tight_layout()
-    save_atomic(os.path.join(run_dir, "extrapolation.png"), lambda p: fig.savefig(p, dpi=110, format="png"))
-    writer.add_figure("reward/extrapolation", fig)
+def save_figure(fig, run_dir, name, writer, dpi):
+    save_atomic(os.path.join(run_dir, f"{name}.png"), lambda p: fig.savefig(p, dpi=dpi, format="png"))
+    writer.add_figure(f"reward/{name}", fig)
     plt.close(fig)
 
-    if attention:
-        demo_rewards = [(r, d) for r, d in zip(rewards, demos) if not d.extrapolation]
-        best = max(((r.max(), int(r.argmax()), d) for r, d in demo_rewards), key=lambda t: t[0])
-        worst = min(((r.min(), int(r.argmin()), d) for r, d in demo_rewards), key=lambda t: t[0])
-        fig, axes = plt.subplots(2, 4, figsize=(10, 5.4))
-        for row, (value, t, d) in enumerate((best, worst)):
-            stack = d.frames[stack_indices(t)]
-            heat = attention_map(net, stack, mask, device)
-            for f in range(4):
-                axes[row, f].imshow(stack[f], cmap="gray")
-                axes[row, f].imshow(heat[f], cmap="jet", alpha=0.5)
-                axes[row, f].axis("off")
-            axes[row, 0].set_title(
-                f"{'max' if row == 0 else 'min'} r_hat {value:.2f} (demo {d.name}, t={t})", fontsize=9, loc="left"
-            )
-        fig.tight_layout()
-        save_atomic(os.path.join(run_dir, "attention.png"), lambda p: fig.savefig(p, dpi=100, format="png"))
-        writer.add_figure("reward/attention", fig)
-        plt.close(fig)
-    for key in (
-        "val_accuracy",
-        "pearson_all",
-        "spearman_all",
-        "pearson_heldout",
-        "spearman_heldout",
-        "spearman_all_per_state",
-        "spearman_heldout_per_state",
-    ):
-        if metrics[key] is not None:
-            writer.add_scalar(f"reward/{key}", metrics[key], 0)
-    return metrics
+
+def log_reward_metrics(metrics, writer):
+    logged = "val_accuracy pearson_all spearman_all pearson_heldout spearman_heldout spearman_all_per_state"
+    for key in [k for k in logged.split() + ["spearman_heldout_per_state"] if metrics[k] is not None]:
+        writer.add_scalar(f"reward/{key}", metrics[key], 0)
+    rho, rho_state = (
+        f"{r:.3f}" if r is not None else "n/a" for r in (metrics["spearman_heldout"], metrics["spearman_heldout_per_state"])
+    )
+    print(
+        f"reward: val accuracy {metrics['val_accuracy']:.3f} | Spearman of summed r_hat: all {metrics['spearman_all']:.3f}, "
+        f"demos {metrics['spearman_demos']:.3f}, held out {rho} | of mean r_hat per state: all "
+        f"{metrics['spearman_all_per_state']:.3f}, demos {metrics['spearman_demos_per_state']:.3f}, held out {rho_state}"
+    )
 
 
-# ---- PPO on the learned reward sigmoid(r_hat(s_{t+1})) (paper §5.2 "Experimental Setup") ----
-def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
-    torch.nn.init.orthogonal_(layer.weight, std)
-    torch.nn.init.constant_(layer.bias, bias_const)
-    return layer
+def save_atomic(path, save_fn):
+    """Write through a temp name so that a killed run never leaves a half-written file."""
+    tmp = path + ".tmp"
+    save_fn(tmp)
+    os.replace(tmp, path)
 
 
-class AtariAgent(nn.Module):
-    """Nature-CNN trunk shared by a categorical policy and a value head; uint8 frames in."""
-
-    def __init__(self, num_actions):
-        super().__init__()
-        self.network = nn.Sequential(
-            layer_init(nn.Conv2d(4, 32, 8, stride=4)),
-            nn.ReLU(),
-            layer_init(nn.Conv2d(32, 64, 4, stride=2)),
-            nn.ReLU(),
-            layer_init(nn.Conv2d(64, 64, 3, stride=1)),
-            nn.ReLU(),
-            nn.Flatten(),
-            layer_init(nn.Linear(64 * 7 * 7, 512)),
-            nn.ReLU(),
-        )
-        self.actor = layer_init(nn.Linear(512, num_actions), std=0.01)
-        self.critic = layer_init(nn.Linear(512, 1), std=1)
-
-    def get_value(self, x):
-        return self.critic(self.network(x / 255.0))
-
-    def get_action_and_value(self, x, action=None):
-        hidden = self.network(x / 255.0)
-        logits = self.actor(hidden)
-        probs = torch.distributions.Categorical(logits=logits)
-        if action is None:
-            action = probs.sample()
-        return action, probs.log_prob(action), probs.entropy(), self.critic(hidden)
+def env_from_argv(argv, default):
+    """The --env (or --env-id) value on the command line, read before tyro parses the rest."""
+    for i, arg in enumerate(argv):
+        if arg in ("--env", "--env-id") and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(("--env=", "--env-id=")):
+            return arg.split("=", 1)[1]
+    return default
 
 
-def rollout_rewards(reward_net, next_frames, mask, device):
-    """r_t = sigmoid(r_hat(masked s_{t+1})) (paper §5.2) for a whole rollout of uint8 stacks (T, N, 4, 84, 84) -> (T, N),
-    REWARD_PASS_BATCH stacks per forward pass instead of one small pass per env step."""
-    with torch.no_grad():
-        flat_frames = next_frames.reshape((-1,) + next_frames.shape[2:])
-        r_hat = torch.cat([reward_net(preprocess(chunk, mask, device)) for chunk in flat_frames.split(REWARD_PASS_BATCH)])
-    return torch.sigmoid(r_hat).view(next_frames.shape[:2])
+def parse_args(argv=None):
+    """Args from the command line, the env-dependent defaults filled in first so that --help shows them: the shipped
+    demo file, and Enduro mode (on for Enduro only, unless --enduro-mode or --no-enduro-mode says, the last one wins) with
+    its pair and step counts (paper §5.2 and App. D: 6,000 pairs, 30,000 steps; Enduro 2,000 pairs, 10,000 steps)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    env_id = env_from_argv(argv, Args.env)
+    flags = [a.replace("_", "-") for a in argv if a.replace("_", "-") in ("--enduro-mode", "--no-enduro-mode")]
+    enduro = flags[-1] == "--enduro-mode" if flags else game_of(env_id) == "Enduro"
+    pairs, steps = (2000, 10_000) if enduro else (6000, 30_000)
+    default = Args(env=env_id, demos=shipped_demos(env_id), enduro_mode=enduro, num_pairs=pairs, reward_steps=steps)
+    return tyro.cli(Args, args=argv, default=default)
 
 
-def train_ppo(reward_net, mask, args, device, run_dir, writer):
-    """CleanRL's ppo_atari loop, with the env reward replaced by r_t = sigmoid(r_hat(masked s_{t+1})) (paper §5.2).
-    Lines that T-REX changes say "T-REX:"; resume lines say "resume:"."""
-    batch_size = int(args.num_envs * args.num_steps)
-    minibatch_size = int(batch_size // args.num_minibatches)
-    num_iterations = args.total_timesteps // batch_size
-    anneal_iterations = (args.anneal_timesteps or args.total_timesteps) // batch_size  # T-REX: a schedule's prefix
-
-    # env setup
-    # SAME_STEP autoreset: the step that ends an episode returns the reset observation, and the final one in
-    # infos["final_obs"], as CleanRL's loop assumes (gymnasium 1.x's default, NEXT_STEP, adds a step that is no
-    # transition). Envs in subprocesses pay only when there are cores to spare.
-    if args.vector_env == "ale":  # T-REX: an option, ale-py's vector env
-        envs = AleVectorGames(args.env, args.num_envs)
-    else:
-        vector_env = gym.vector.AsyncVectorEnv if (os.cpu_count() or 1) > 4 else gym.vector.SyncVectorEnv
-        envs = vector_env(
-            [make_env(args.env, training=True) for _ in range(args.num_envs)],
-            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-        )
-    assert isinstance(envs.single_action_space, gym.spaces.Discrete), "only discrete action space is supported"
-
-    agent = AtariAgent(envs.single_action_space.n).to(device)
-    optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    # resume: the agent, its optimizer and the RNGs from runs/<run_name>/checkpoint.pt
-    first_iteration, global_step = 1, 0
-    checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
-    if args.resume and os.path.exists(checkpoint_path):
-        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
-        agent.load_state_dict(checkpoint["agent"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        first_iteration, global_step = checkpoint["iteration"] + 1, checkpoint["global_step"]
-        torch.set_rng_state(checkpoint["torch_rng"])
-        np.random.set_state(checkpoint["numpy_rng"])
-        print(f"resumed PPO at update {first_iteration} (step {global_step:,})")
-
-    # ALGO Logic: Storage setup
-    # uint8 frames: a quarter of CleanRL's float32 buffer, the same numbers (the agent divides by 255)
-    obs = torch.zeros((args.num_steps, args.num_envs) + envs.single_observation_space.shape, dtype=torch.uint8).to(device)
-    actions = torch.zeros((args.num_steps, args.num_envs) + envs.single_action_space.shape).to(device)
-    logprobs = torch.zeros((args.num_steps, args.num_envs)).to(device)
-    rewards = torch.zeros((args.num_steps, args.num_envs)).to(device)
-    dones = torch.zeros((args.num_steps, args.num_envs)).to(device)
-    values = torch.zeros((args.num_steps, args.num_envs)).to(device)
-    # T-REX: s_{t+1} of every step, scored by the reward net in one pass after the rollout
-    next_frames = torch.zeros_like(obs)
-    # T-REX: each game's return under the learned reward, logged beside its true score
-    learned_game_return, game_length = np.zeros(args.num_envs), np.zeros(args.num_envs, np.int64)
-    recent_true, recent_learned = [], []
-
-    # TRY NOT TO MODIFY: start the game
-    start_time = time.time()
-    # resume: a resumed run starts fresh games (the emulator state is not checkpointed), seeded by its first iteration
-    next_obs, _ = envs.reset(seed=args.seed + first_iteration)
-    next_obs = torch.as_tensor(next_obs).to(device)  # uint8, see obs
-    next_done = torch.zeros(args.num_envs).to(device)
-
-    # CleanRL's switches stay at its defaults, the authors' Baselines PPO: anneal_lr, norm_adv, clip_vloss on, no target_kl
-    for iteration in range(first_iteration, num_iterations + 1):
-        # Annealing the rate
-        frac = 1.0 - (iteration - 1.0) / anneal_iterations  # T-REX: CleanRL anneals over num_iterations
-        lrnow = frac * args.learning_rate
-        optimizer.param_groups[0]["lr"] = lrnow
-        clip_coef = frac * args.clip_coef  # T-REX: the authors' Baselines PPO anneals the clip range too (CleanRL: fixed)
-
-        game_ends = []  # T-REX: (step, env, true score, global_step) of each game that ended in this rollout
-        for step in range(0, args.num_steps):
-            global_step += args.num_envs
-            obs[step] = next_obs
-            dones[step] = next_done
-
-            # ALGO LOGIC: action logic
-            with torch.no_grad():
-                action, logprob, _, value = agent.get_action_and_value(next_obs)
-                values[step] = value.flatten()
-            actions[step] = action
-            logprobs[step] = logprob
-
-            # TRY NOT TO MODIFY: execute the game and log data.
-            next_obs, _, terminations, truncations, infos = envs.step(action.cpu().numpy())  # T-REX: env reward unused
-            next_done = np.logical_or(terminations, truncations)
-            # T-REX: the reward sees s_{t+1}; for an episode that ended that is its final observation, not the reset one
-            next_frames[step] = torch.as_tensor(next_obs).to(device)
-            if next_done.any():
-                final_frames = np.stack(infos["final_obs"][next_done])
-                next_frames[step, torch.as_tensor(next_done)] = torch.as_tensor(final_frames).to(device)
-            next_obs, next_done = torch.as_tensor(next_obs).to(device), torch.Tensor(next_done).to(device)  # uint8 obs
-
-            # EpisodicLife ends an episode at each lost life: a game's true score comes as final_info["game_return"]
-            # when the game really ends (gymnasium 1.x final_info: a dict of arrays, "_<key>" marks the envs)
-            final_info = infos.get("final_info", {})
-            for i in np.flatnonzero(final_info.get("_game_return", [])):
-                game_ends.append((step, i, final_info["game_return"][i], global_step))  # T-REX: logged below
-
-        rewards[:] = rollout_rewards(reward_net, next_frames, mask, device)  # T-REX: the learned reward, in one pass
-        # T-REX: each game's learned return, step by step, logged when the game ended
-        for step, step_rewards in enumerate(rewards.cpu().numpy()):
-            learned_game_return += step_rewards
-            game_length += 1
-            while game_ends and game_ends[0][0] == step:
-                _, i, true_return, end_step = game_ends.pop(0)
-                writer.add_scalar("charts/episodic_return", true_return, end_step)
-                writer.add_scalar("charts/learned_episodic_return", learned_game_return[i], end_step)
-                writer.add_scalar("charts/episodic_length", game_length[i], end_step)
-                recent_true.append(true_return)
-                recent_learned.append(learned_game_return[i])
-                learned_game_return[i], game_length[i] = 0.0, 0
-
-        # bootstrap value if not done
-        with torch.no_grad():
-            next_value = agent.get_value(next_obs).reshape(1, -1)
-            advantages = torch.zeros_like(rewards).to(device)
-            lastgaelam = 0
-            for t in reversed(range(args.num_steps)):
-                if t == args.num_steps - 1:
-                    nextnonterminal = 1.0 - next_done
-                    nextvalues = next_value
-                else:
-                    nextnonterminal = 1.0 - dones[t + 1]
-                    nextvalues = values[t + 1]
-                delta = rewards[t] + args.gamma * nextvalues * nextnonterminal - values[t]
-                advantages[t] = lastgaelam = delta + args.gamma * args.gae_lambda * nextnonterminal * lastgaelam
-            returns = advantages + values
-
-        # flatten the batch
-        b_obs = obs.reshape((-1,) + envs.single_observation_space.shape)
-        b_logprobs = logprobs.reshape(-1)
-        b_actions = actions.reshape((-1,) + envs.single_action_space.shape)
-        b_advantages = advantages.reshape(-1)
-        b_returns = returns.reshape(-1)
-        b_values = values.reshape(-1)
-
-        # Optimizing the policy and value network
-        b_inds = np.arange(batch_size)
-        clipfracs = []
-        for epoch in range(args.update_epochs):
-            np.random.shuffle(b_inds)
-            for start in range(0, batch_size, minibatch_size):
-                end = start + minibatch_size
-                mb_inds = b_inds[start:end]
-
-                _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb_inds], b_actions.long()[mb_inds])
-                logratio = newlogprob - b_logprobs[mb_inds]
-                ratio = logratio.exp()
-
-                with torch.no_grad():
-                    # calculate approx_kl http://joschu.net/blog/kl-approx.html
-                    old_approx_kl = (-logratio).mean()
-                    approx_kl = ((ratio - 1) - logratio).mean()
-                    clipfracs += [((ratio - 1.0).abs() > clip_coef).float().mean().item()]  # T-REX: annealed clip
-
-                mb_advantages = b_advantages[mb_inds]
-                mb_advantages = (mb_advantages - mb_advantages.mean()) / (mb_advantages.std() + 1e-8)
-
-                # Policy loss
-                pg_loss1 = -mb_advantages * ratio
-                pg_loss2 = -mb_advantages * torch.clamp(ratio, 1 - clip_coef, 1 + clip_coef)  # T-REX: annealed clip
-                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
-
-                # Value loss
-                newvalue = newvalue.view(-1)
-                v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
-                v_clipped = b_values[mb_inds] + torch.clamp(
-                    newvalue - b_values[mb_inds],
-                    -clip_coef,  # T-REX: annealed clip
-                    clip_coef,
-                )
-                v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
-                v_loss_max = torch.max(v_loss_unclipped, v_loss_clipped)
-                v_loss = 0.5 * v_loss_max.mean()
-
-                entropy_loss = entropy.mean()
-                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
-
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                optimizer.step()
-
-        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
-        var_y = np.var(y_true)
-        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
-
-        # TRY NOT TO MODIFY: record rewards for plotting purposes
-        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
-        writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
-        writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
-        writer.add_scalar("losses/entropy", entropy_loss.item(), global_step)
-        writer.add_scalar("losses/old_approx_kl", old_approx_kl.item(), global_step)
-        writer.add_scalar("losses/approx_kl", approx_kl.item(), global_step)
-        writer.add_scalar("losses/clipfrac", np.mean(clipfracs), global_step)
-        writer.add_scalar("losses/explained_variance", explained_var, global_step)
-        sps = int((global_step - (first_iteration - 1) * batch_size) / (time.time() - start_time))  # resume: this run's steps
-        writer.add_scalar("charts/SPS", sps, global_step)
-        if recent_true:  # T-REX: the true score of the games that ended beside their learned return
-            print(
-                f"PPO update {iteration:5d}/{num_iterations} step {global_step:10,d} SPS {sps:5d} | last games: true "
-                f"return {np.mean(recent_true):7.1f} learned {np.mean(recent_learned):8.1f}",
-                flush=True,
-            )
-            recent_true, recent_learned = [], []
-        if iteration % args.save_every == 0 or iteration == num_iterations:  # resume: checkpoint
-            state = {
-                "agent": agent.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "iteration": iteration,
-                "global_step": global_step,
-                "torch_rng": torch.get_rng_state(),
-                "numpy_rng": np.random.get_state(),
-            }
-            save_atomic(checkpoint_path, lambda p: torch.save(state, p))
-
-    envs.close()
-    return agent, global_step
-
-
-# ---- Policy evaluation (paper Table 1: 30 trials; here stochastic full games, no episodic life) ----
-def evaluate_policy(agent, env_id, episodes, seed, device):
-    env = make_env(env_id, training=False)()
-    generator = torch.Generator().manual_seed(seed)
-    returns = []
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=seed + ep)
-        done, score = False, 0.0
-        while not done:
-            with torch.no_grad():
-                logits = agent.actor(agent.network(torch.as_tensor(obs[None], device=device) / 255.0)).cpu()
-            obs, reward, terminated, truncated, _ = env.step(
-                int(torch.multinomial(logits.softmax(-1), 1, generator=generator))
-            )
-            score += reward
-            done = terminated or truncated
-        returns.append(score)
-    env.close()
-    return {
-        "episodes": episodes,
-        "mean_return": float(np.mean(returns)),
-        "std_return": float(np.std(returns)),
-        "best_episode": float(np.max(returns)),
-        "returns": [float(r) for r in returns],
-    }
-
-
-def main():
+def main(make_envs=make_vector_env):
     args = parse_args()
     try:
-        run(args)
+        run(args, make_envs)
     except UserError as e:
         sys.exit(f"error: {e}")
-
-
-def run(args):
-    t0 = time.time()
-    command = "python " + " ".join(sys.argv)
-    if args.env not in gym.registry:
-        raise UserError(f"unknown env '{args.env}'; use an Atari id such as BreakoutNoFrameskip-v4")
-    if "ale_py" not in str(gym.spec(args.env).entry_point):
-        raise UserError(
-            f"'{args.env}' is not an Atari env; trex_atari.py runs <Game>NoFrameskip-v4 ids (trex_mujoco.py runs MuJoCo)"
-        )
-    game = game_of(args.env)
-    if game not in MASKS:
-        print(
-            f"warning: no score mask for {game} (masks exist for {', '.join(MASKS)}); the reward net sees the whole "
-            f"screen, score included",
-            file=sys.stderr,
-        )
-    mask = MASKS.get(game, (0, 0))
-    enduro = args.enduro_mode
-    if args.min_snippet_len < 1 or args.max_snippet_len <= args.min_snippet_len:
-        raise UserError("need 1 <= --min-snippet-len < --max-snippet-len")
-    if args.anneal_timesteps is not None and args.anneal_timesteps < args.total_timesteps:
-        raise UserError(
-            f"--anneal-timesteps {args.anneal_timesteps} is below --total-timesteps {args.total_timesteps}: the learning "
-            "rate would turn negative; anneal over at least the whole run"
-        )
-    if min(args.num_pairs, args.num_val_pairs, args.reward_steps, args.reward_batch_size) < 1:
-        raise UserError("--num-pairs, --num-val-pairs, --reward-steps and --reward-batch-size must be at least 1")
-
-    # the run folder is checked before the demos are replayed (a minute for a long game)
-    ranking = "preferences" if args.preferences else "gt"
-    run_name = args.run_name or f"{args.env}__trex__{ranking}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
-    if args.resume and not os.path.isdir(run_dir):
-        raise UserError(f"--resume: no run folder {run_dir}; pass the --run-name of the run to continue")
-    reward_path = os.path.join(run_dir, "reward_model.pt")
-    reward_checkpoint_path = os.path.join(run_dir, "reward_checkpoint.pt")  # resume: reward learning under way
-    if not args.resume and (os.path.exists(reward_path) or os.path.exists(reward_checkpoint_path)):
-        raise UserError(f"{run_dir} already holds a run; pass --resume to continue it, or another --run-name")
-
-    demos = load_demos(args.demos, args.env)
-    train_demos = [d for d in demos if not d.extrapolation]
-    if len(train_demos) < 2:
-        raise UserError(f"need at least 2 demos, but '{args.demos}' holds {len(train_demos)}")
-    ranked_pairs = read_preferences(args.preferences, train_demos) if args.preferences else ranked_pairs_by_score(train_demos)
-    if not ranked_pairs:
-        raise UserError(f"all demos in '{args.demos}' have the same score; nothing to rank")
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    reward_source = args.reward_model or (reward_path if args.resume and os.path.exists(reward_path) else None)
-    # a reward net to reuse is loaded (and so checked) before the run folder exists: a bad one leaves no folder behind
-    net = None if reward_source is None else load_reward_model(reward_source, args.env, device)
-    os.makedirs(run_dir, exist_ok=True)
-    scores = np.array([d.true_return for d in train_demos])
-    print(
-        f"{args.env}: {len(train_demos)} demos (scores {scores.min():g}..{scores.max():g}, mean {scores.mean():.1f}), "
-        f"{len(demos) - len(train_demos)} held-out episodes; ranking: {args.preferences or 'true score'}; "
-        f"{'Enduro mode, ' if enduro else ''}device {device}"
-    )
-
-    writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    lengths = np.array([len(d.frames) for d in train_demos])
-    val_pairs = sample_pairs(lengths, ranked_pairs, args.num_val_pairs, args, enduro, np.random.default_rng([args.seed, 2]))
-    phase_s, phase_start = {"demos": time.time() - t0}, time.time()  # wall-clock seconds of each phase, this process
-    if net is None:
-        net, val_accuracy = learn_reward(
-            train_demos, ranked_pairs, val_pairs, args, mask, enduro, device, writer, reward_checkpoint_path
-        )
-        save_reward_model(reward_path, net, args.env)
-        os.remove(reward_checkpoint_path)  # resume: from here on a resumed run loads reward_model.pt
-    else:
-        print(f"loaded reward net from {reward_source}")
-        val_accuracy = pair_accuracy(net, [d.frames for d in train_demos], val_pairs, mask, device)
-        if reward_source != reward_path:
-            save_reward_model(reward_path, net, args.env)
-    net.eval()
-    phase_s["reward"], phase_start = time.time() - phase_start, time.time()
-    reward_metrics = evaluate_reward(
-        net, demos, val_accuracy, mask, device, run_dir, writer, args.env, ranking, args.attention_maps
-    )
-    phase_s["reward_evaluation"], phase_start = time.time() - phase_start, time.time()
-    rho = reward_metrics["spearman_heldout"]
-    rho_state = reward_metrics["spearman_heldout_per_state"]
-    print(
-        f"reward: val accuracy {val_accuracy:.3f} | Spearman of summed r_hat: all {reward_metrics['spearman_all']:.3f}, "
-        f"demos {reward_metrics['spearman_demos']:.3f}, held out {'n/a' if rho is None else f'{rho:.3f}'} | of mean "
-        f"r_hat per state: all {reward_metrics['spearman_all_per_state']:.3f}, demos "
-        f"{reward_metrics['spearman_demos_per_state']:.3f}, held out {'n/a' if rho_state is None else f'{rho_state:.3f}'}"
-    )
-
-    policy_metrics, total_steps = None, 0
-    if not args.reward_only:
-        for p in net.parameters():
-            p.requires_grad_(False)
-        agent, total_steps = train_ppo(net, mask, args, device, run_dir, writer)
-        policy = {"env": args.env, "agent": agent.state_dict(), "obs_rms": None}  # Atari: no observation normalisation
-        save_atomic(os.path.join(run_dir, "policy.pt"), lambda p: torch.save(policy, p))
-        phase_s["ppo"], phase_start = time.time() - phase_start, time.time()
-        policy_metrics = evaluate_policy(agent, args.env, args.eval_episodes, args.seed * 1000 + EVAL_SEED_OFFSET, device)
-        phase_s["policy_evaluation"] = time.time() - phase_start
-        writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
-        print(
-            f"policy: score {policy_metrics['mean_return']:.1f} +- {policy_metrics['std_return']:.1f} over "
-            f"{args.eval_episodes} games, best {policy_metrics['best_episode']:g} (best demo {scores.max():g})"
-        )
-
-    results = {
-        "env": args.env,
-        "algo": "trex",
-        "seed": args.seed,
-        "num_demos": len(train_demos),
-        "ranking": ranking,
-        "preferences": args.preferences,
-        "enduro_mode": enduro,
-        "mask": list(mask),
-        "demos": {"best_return": float(scores.max()), "mean_return": float(scores.mean())},
-        "reward": reward_metrics,
-        "policy": policy_metrics,
-        "total_timesteps": total_steps,
-        "wall_time_s": time.time() - t0,
-        "cpu_time_s": time.process_time(),  # all threads of this process: the CPU cost, however many runs shared the cores
-        "phase_wall_time_s": phase_s,
-        "command": command,
-        "args": vars(args),
-    }
-    save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))
-    writer.close()
-    print(f"results: {os.path.join(run_dir, 'results.json')}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """PPO agent-steps/s of trex_atari.py's train_ppo, unchanged, with the learned reward net and with a stand-in reward
-that costs nothing (issue #3: the learned reward should cost <= 15 %), and how ale-py's native vector env compares
-with our env stack (the Baselines wrappers of the authors' code).
+that costs nothing (issue #3: the learned reward should cost <= 15 %), and how ale-py's native vector env
+(benchmarks/atari_ale_vector_env.py) compares with our env stack (the Baselines wrappers of the authors' code).
 
     python benchmarks/atari_ppo_sps.py --updates 5
 """
@@ -24,6 +24,7 @@ from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 REPO_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO_DIR)
 import trex_atari as ta  # noqa: E402
+from benchmarks.atari_ale_vector_env import AleVectorGames, AtariVectorEnv, rom_name  # noqa: E402
 
 
 @dataclass
@@ -37,8 +38,8 @@ class Args:
     num_steps: int = 128
     """steps per env per update (trex_atari.py's default)"""
     compare_native: bool = True
-    """also measure PPO on ale-py's AtariVectorEnv (--vector-env ale), and compare its frames and the reward's ranking
-    of 12 games with our env stack's"""
+    """also measure PPO on ale-py's AtariVectorEnv (benchmarks/atari_ale_vector_env.py), and compare its frames and the
+    reward's ranking of 12 games with our env stack's"""
     reward_model: str = os.path.join(REPO_DIR, "reference", "icml2019_trex", "breakout_progress_masking.params")
     """the reward net that ranks the games on both stacks (the authors' Breakout net)"""
 
@@ -50,7 +51,7 @@ class ZeroReward(torch.nn.Module):
         return torch.zeros(len(x), device=x.device)
 
 
-def ppo_sps(reward_net, args, updates, vector_env="gymnasium"):
+def ppo_sps(reward_net, args, updates, make_envs=ta.make_vector_env):
     """Agent steps/s of trex_atari.train_ppo over `updates` PPO updates, in a throw-away run folder."""
     steps = updates * args.num_envs * args.num_steps
     run_args = ta.Args(
@@ -59,14 +60,19 @@ def ppo_sps(reward_net, args, updates, vector_env="gymnasium"):
         num_envs=args.num_envs,
         num_steps=args.num_steps,
         save_every=10**9,
-        vector_env=vector_env,
     )
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     with tempfile.TemporaryDirectory() as run_dir:
         writer = SummaryWriter(run_dir)
         start = time.time()
         ta.train_ppo(
-            reward_net.to(device).eval(), ta.MASKS.get(ta.game_of(args.env), (0, 0)), run_args, device, run_dir, writer
+            reward_net.to(device).eval(),
+            ta.MASKS.get(ta.game_of(args.env), (0, 0)),
+            run_args,
+            device,
+            run_dir,
+            writer,
+            make_envs,
         )
         seconds = time.time() - start
         writer.close()
@@ -84,9 +90,7 @@ def lockstep_games(env_id, epsilons, max_steps):
     games, t_ours, t_native, steps = [], 0.0, 0.0, 0
     for g, epsilon in enumerate(epsilons):
         ours = FrameStackObservation(ta.WarpFrame(ta.MaxAndSkip(gym.make(env_id))), 4)
-        native = ta.AtariVectorEnv(
-            ta.AleVectorGames.rom_name(env_id), 1, noop_max=0, use_fire_reset=False, reward_clipping=False, num_threads=1
-        )
+        native = AtariVectorEnv(rom_name(env_id), 1, noop_max=0, use_fire_reset=False, reward_clipping=False, num_threads=1)
         ours.reset(seed=g)
         native.reset(seed=g)
         rng = np.random.default_rng(g)
@@ -117,7 +121,7 @@ def lockstep_games(env_id, epsilons, max_steps):
 
 
 def compare_native(env_id, reward_model, max_steps=3000):
-    """Our env stack against ale-py's AtariVectorEnv (trex_atari.py --vector-env ale) on the same games: how far
+    """Our env stack against ale-py's AtariVectorEnv (benchmarks/atari_ale_vector_env.py) on the same games: how far
     their frames and r_hat differ, and the reward net's ranking of the games on both."""
     games, sps_ours, sps_native = lockstep_games(env_id, np.linspace(0.0, 0.9, 12), max_steps)
     device = torch.device("cpu")
@@ -179,9 +183,9 @@ def main():
         f"(overhead {100 * (zero_sps / learned_sps - 1):.1f} %)"
     )
     if args.compare_native:
-        native_sps = ppo_sps(ta.RewardNet(), args, args.updates, vector_env="ale")
+        native_sps = ppo_sps(ta.RewardNet(), args, args.updates, AleVectorGames)
         print(
-            f"learned reward, --vector-env ale   : {native_sps:7.1f} agent steps/s ({native_sps / learned_sps:.2f}x our stack)"
+            f"learned reward, ale-py vector env  : {native_sps:7.1f} agent steps/s ({native_sps / learned_sps:.2f}x our stack)"
         )
         result = compare_native(args.env, args.reward_model)
         print(

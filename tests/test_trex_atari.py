@@ -1,8 +1,10 @@
 import csv
 import functools
+import importlib.util
 import json
 import os
 import re
+import types
 
 import gymnasium as gym
 import numpy as np
@@ -21,8 +23,15 @@ SHIPPED = os.path.join(REPO, "demos", "BreakoutNoFrameskip-v4.npz")
 ENV = "BreakoutNoFrameskip-v4"
 
 
-def _args(**kw):
-    return ta.Args(**kw)
+def _benchmark(name):
+    """A benchmarks/ script, imported as a module."""
+    spec = importlib.util.spec_from_file_location(name, os.path.join(REPO, "benchmarks", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+ALE = _benchmark("atari_ale_vector_env")
 
 
 # ---- preprocessing (paper §5.2 "Experimental Setup", App. D: score and lives masked) ----
@@ -98,7 +107,7 @@ def test_sampler_invariants_progress_prior_lengths_labels():
     pairs = ta.ranked_pairs_by_score(demos)
     assert (1, 2) not in pairs and (2, 1) not in pairs  # equal scores give no pair
     lengths = np.array([len(d.frames) for d in demos])
-    a, b, labels = ta.sample_pairs(lengths, pairs, 2000, _args(), False, np.random.default_rng(0))
+    a, b, labels = ta.sample_pairs(lengths, pairs, 2000, (50, 100), False, np.random.default_rng(0))
     assert 0.4 < labels.mean() < 0.6
     for sa, sb, label in zip(a, b, labels):
         worse, better = (sa, sb) if label == 1 else (sb, sa)
@@ -112,7 +121,7 @@ def test_sampler_invariants_progress_prior_lengths_labels():
 def test_enduro_sampler_uses_whole_downsampled_trajectories():
     demos = _fake_demos([1, 3, 8], [900, 1000, 1200])
     lengths = np.array([len(d.frames) for d in demos])
-    a, b, labels = ta.sample_pairs(lengths, ta.ranked_pairs_by_score(demos), 500, _args(), True, np.random.default_rng(0))
+    a, b, labels = ta.sample_pairs(lengths, ta.ranked_pairs_by_score(demos), 500, (50, 100), True, np.random.default_rng(0))
     assert set(a[:, 3]) == {3, 4, 5, 6} and np.all(a[:, 3] == b[:, 3])  # one shared stride
     assert set(a[:, 1]) == set(range(6))  # crops 0..5, each side on its own
     for demo, start, count, stride in np.concatenate([a, b]):
@@ -128,10 +137,14 @@ def test_loss_is_bradley_terry_cross_entropy():
 # ---- human preferences (paper §5.3 and App. F "Human rankings": the authors' Mechanical Turk labels) ----
 @pytest.mark.skipif(not os.path.exists(HUMAN_LABELS), reason="reference label file absent")
 def test_reference_preferences_parse_with_their_labels():
-    demos = _fake_demos(range(12), [200] * 12)
-    pairs = ta.read_preferences(HUMAN_LABELS, demos)
     with open(HUMAN_LABELS) as f:
         rows = list(csv.DictReader(f))
+    scores = {row[n]: float(row[f"score{n}"]) for row in rows for n in "AB"}  # the authors' demos, as the CSV scores them
+    demos = [
+        ta.Demo(f"{50 * (i + 1):05d}", scores.get(f"{50 * (i + 1):05d}", 0.0), np.zeros((200, 84, 84), np.uint8), False)
+        for i in range(12)
+    ]
+    pairs = ta.read_preferences(HUMAN_LABELS, demos)
     assert len(pairs) == len(rows) == 59
     names = [d.name for d in demos]
     prefers_b = [names[better] == row["B"] for (worse, better), row in zip(pairs, rows)]
@@ -155,6 +168,21 @@ def test_bad_preferences_are_one_clear_error(tmp_path, content, expected):
         ta.read_preferences(str(path), _fake_demos([0, 1], [100, 100]))
 
 
+@pytest.mark.skipif(not (os.path.exists(HUMAN_LABELS) and os.path.exists(SHIPPED)), reason="reference labels or demos absent")
+def test_labels_of_other_trajectories_with_the_same_names_are_refused():
+    """The authors' Breakout labels name demos 00050..00600 as ours do, but their scoreA/scoreB are of the authors'
+    demos (their 00200 scored 14, ours 7): the shipped demos must not be trained on them."""
+    with np.load(SHIPPED) as f:
+        names, scores, held = f["episode_name"], f["episode_return"], f["episode_extrapolation"]
+    demos = [
+        ta.Demo(str(n), float(s), np.zeros((1, 84, 84), np.uint8), False) for n, s, h in zip(names, scores, held) if not h
+    ]
+    with pytest.raises(
+        ta.UserError, match="line 2: demo 00200 scored 14 by the CSV but 7 in the demo file: the labels describe other"
+    ):
+        ta.read_preferences(HUMAN_LABELS, demos)
+
+
 def test_preferences_saved_by_a_spreadsheet_with_a_bom_are_read(tmp_path):
     path = tmp_path / "labels.csv"
     path.write_bytes("A,B,label,scoreA,scoreB\r\n00050,00100,1,0,1\r\n00100,00050,0,1,0\r\n".encode("utf-8-sig"))
@@ -174,7 +202,7 @@ def test_authors_reward_loads_strictly(tmp_path):
         ta.load_reward_model(str(tmp_path / "bad.params"), ENV, "cpu")
 
 
-def test_per_state_ranking_is_free_of_the_constant_that_pairs_leave_open(tmp_path):
+def test_per_state_ranking_is_free_of_the_constant_that_pairs_leave_open():
     """Two rewards that differ by a constant train identically on equal-length pairs. On games that get
     longer as they score more, the summed return flips with the constant's sign; the mean per state not."""
 
@@ -189,11 +217,7 @@ def test_per_state_ranking_is_free_of_the_constant_that_pairs_leave_open(tmp_pat
     demos = [ta.Demo(f"{i:05d}", float(i), np.full((20 + 10 * i, 84, 84), 20 * i, np.uint8), i >= 3) for i in range(6)]
     metrics = {}
     for c in (-1.0, 1.0):
-        writer = ta.SummaryWriter(str(tmp_path / f"c{c}"))
-        metrics[c] = ta.evaluate_reward(
-            BrightnessPlus(c), demos, 1.0, ta.MASKS["Breakout"], "cpu", str(tmp_path), writer, ENV, "gt", attention=False
-        )
-        writer.close()
+        metrics[c], _ = ta.evaluate_reward(BrightnessPlus(c), demos, ta.MASKS["Breakout"], "cpu")
     assert metrics[-1.0]["spearman_all"] == pytest.approx(-1.0) and metrics[1.0]["spearman_all"] == pytest.approx(1.0)
     for c in (-1.0, 1.0):
         assert metrics[c]["spearman_all_per_state"] == pytest.approx(1.0)
@@ -288,6 +312,20 @@ def test_replay_reproduces_the_recorded_scores_and_caches(tiny_atari_demos, tmp_
     assert demo_scores == sorted(demo_scores) and [d.extrapolation for d in demos] == [False] * 3 + [True] * 2
 
 
+def test_a_frame_cache_that_cannot_be_written_leaves_no_partial_file(tiny_atari_demos, tmp_path, monkeypatch, capsys):
+    path = tmp_path / "demos.npz"
+    path.write_bytes(open(tiny_atari_demos, "rb").read())
+
+    def disk_full(f, **arrays):
+        f.write(b"half a cache")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ta.np, "savez_compressed", disk_full)
+    demos = ta.load_demos(str(path), ENV)
+    assert len(demos) == 5 and "note: could not cache the replayed frames" in capsys.readouterr().out
+    assert sorted(os.listdir(tmp_path)) == ["demos.npz"]
+
+
 def test_replay_that_diverges_is_one_clear_error(tiny_atari_demos, tmp_path):
     with np.load(tiny_atari_demos) as f:
         data = {k: f[k] for k in f.files}
@@ -363,15 +401,33 @@ def test_a_reward_model_that_fails_to_load_leaves_no_run_folder(tiny_atari_demos
         (["--total-timesteps", "2000", "--anneal-timesteps", "1000"], "--anneal-timesteps 1000 is below"),
         # checked before the demos are replayed, so a mistyped --run-name fails at once
         (["--demos", "nope.npz", "--resume"], "--resume: no run folder runs/bad"),
+        (["--demos", "notes.txt"], "'notes.txt' is not a demo file"),
+        (["--reward-steps", "-5"], "--reward-steps is -5; it is a count, pass 1 or more"),
+        (["--total-timesteps", "-1"], "--total-timesteps is -1; it is a count"),
+        (["--num-pairs", "0"], "--num-pairs is 0"),
+        (["--num-val-pairs", "0"], "--num-val-pairs is 0"),
+        (["--reward-batch-size", "0"], "--reward-batch-size is 0"),
+        (["--num-envs", "0"], "--num-envs is 0"),
+        (["--num-steps", "-3"], "--num-steps is -3"),
+        (["--num-minibatches", "0"], "--num-minibatches is 0"),
+        (["--update-epochs", "0"], "--update-epochs is 0"),
+        (["--eval-episodes", "0"], "--eval-episodes is 0"),
+        (["--save-every", "0"], "--save-every is 0"),
+        (["--min-snippet-len", "0"], "--min-snippet-len is 0"),
+        (["--max-snippet-len", "50"], "need 1 <= --min-snippet-len < --max-snippet-len"),
+        (["--total-timesteps", "100"], "one PPO update is --num-envs x --num-steps = 1152 agent steps"),
+        (["--num-minibatches", "5000"], "--num-minibatches at most that"),
     ],
 )
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
+    (tmp_path / "notes.txt").write_text("not a demo file, just notes\n")
     result = run_script("trex_atari.py", *args, "--run-name", "bad", cwd=tmp_path)
     assert result.returncode == 1
     lines = [line for line in result.stderr.splitlines() if line.strip() and not line.startswith(("A.L.E", "[Powered"))]
     assert lines[-1].startswith("error: ") and expected in lines[-1], result.stderr
     if "Asterix" in args[1]:
         assert lines[0].startswith("warning: no score mask for Asterix")
+    assert "pickle" not in result.stderr
     assert not (tmp_path / "runs").exists()
 
 
@@ -392,21 +448,13 @@ class ConstantReward(torch.nn.Module):
         return torch.zeros(len(x))
 
 
-@pytest.mark.parametrize("vector_env", ["gymnasium", "ale"])
-def test_each_game_is_logged_with_its_own_learned_return_and_a_schedule_prefix_anneals_partly(tmp_path, vector_env):
+@pytest.mark.parametrize("make_envs", [ta.make_vector_env, ALE.AleVectorGames], ids=["gymnasium", "ale"])
+def test_each_game_is_logged_with_its_own_learned_return_and_a_schedule_prefix_anneals_partly(tmp_path, make_envs):
     """r_hat = 0 gives sigmoid(0) = 1/2 a step, so every logged game's learned return is half its length. The 4 updates
     are the first quarter of a 16-update schedule (--anneal-timesteps)."""
-    args = ta.Args(
-        env=ENV,
-        total_timesteps=1024,
-        anneal_timesteps=4096,
-        num_envs=2,
-        num_steps=128,
-        save_every=10**9,
-        vector_env=vector_env,
-    )
+    args = ta.Args(env=ENV, total_timesteps=1024, anneal_timesteps=4096, num_envs=2, num_steps=128, save_every=10**9)
     writer = ta.SummaryWriter(str(tmp_path))
-    ta.train_ppo(ConstantReward(), ta.MASKS["Breakout"], args, torch.device("cpu"), str(tmp_path), writer)
+    ta.train_ppo(ConstantReward(), ta.MASKS["Breakout"], args, torch.device("cpu"), str(tmp_path), writer, make_envs)
     writer.close()
     events = EventAccumulator(str(tmp_path)).Reload()
     learned = events.Scalars("charts/learned_episodic_return")
@@ -419,7 +467,7 @@ def test_each_game_is_logged_with_its_own_learned_return_and_a_schedule_prefix_a
 
 
 def test_ale_vector_env_ends_an_episode_at_a_lost_life_and_reports_each_game_with_its_true_score():
-    envs = ta.AleVectorGames(ENV, 2)
+    envs = ALE.AleVectorGames(ENV, 2)
     _, info = envs.reset(seed=0)
     lives, score, rng = info["lives"].copy(), np.zeros(2), np.random.default_rng(0)
     life_losses, games = 0, []
@@ -444,7 +492,7 @@ def test_ale_vector_env_ends_an_episode_at_a_lost_life_and_reports_each_game_wit
 def test_ale_vector_env_plays_the_same_game_as_our_stack_with_nearly_the_same_frames():
     """Both without no-op and FIRE starts, so that the emulators stay in step; ale-py grays before the max-pool."""
     ours = ta.FrameStackObservation(ta.WarpFrame(ta.MaxAndSkip(gym.make(ENV))), 4)
-    native = ta.AtariVectorEnv("breakout", 1, noop_max=0, use_fire_reset=False, reward_clipping=False, num_threads=1)
+    native = ALE.AtariVectorEnv(ALE.rom_name(ENV), 1, noop_max=0, use_fire_reset=False, reward_clipping=False, num_threads=1)
     ours.reset(seed=0)
     native.reset(seed=0)
     rng, differing, score = np.random.default_rng(0), [], 0.0
@@ -487,9 +535,6 @@ def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
     results = json.loads((run_dir / "results.json").read_text())
     assert results["algo"] == "trex" and results["env"] == ENV and results["num_demos"] == 3
     assert set(results) >= {"env", "algo", "seed", "policy", "total_timesteps", "wall_time_s", "command", "args"}
-    phases = results["phase_wall_time_s"]  # every phase timed, together within the run's wall-clock
-    assert list(phases) == ["demos", "reward", "reward_evaluation", "ppo", "policy_evaluation"]
-    assert all(t > 0 for t in phases.values()) and sum(phases.values()) <= results["wall_time_s"]
     assert results["cpu_time_s"] > 0
     assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "returns"}
     assert set(results["reward"]) >= {
@@ -509,7 +554,7 @@ def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
         assert (run_dir / name).stat().st_size > 0
     policy = torch.load(run_dir / "policy.pt", map_location="cpu", weights_only=True)
     assert set(policy) == {"env", "agent", "obs_rms"} and policy["env"] == ENV and policy["obs_rms"] is None
-    ta.AtariAgent(4).load_state_dict(policy["agent"])  # Breakout: 4 actions; strict
+    ta.Agent(types.SimpleNamespace(single_action_space=gym.spaces.Discrete(4))).load_state_dict(policy["agent"])  # strict
     events = EventAccumulator(str(run_dir))
     events.Reload()
     tags = set(events.Tags()["scalars"])
@@ -543,6 +588,17 @@ def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
     again = json.loads((tmp_path / "runs" / "reuse" / "results.json").read_text())
     assert again["policy"] is None
     assert again["reward"]["trajectories"] == results["reward"]["trajectories"]  # the same net, reloaded
+
+
+def test_phase_times_benchmark_times_each_phase_of_an_unchanged_run(tiny_atari_demos, tmp_path):
+    argv = ["--demos", str(tiny_atari_demos), "--num-pairs", "10", "--num-val-pairs", "5", "--reward-steps", "5"]
+    argv += ["--total-timesteps", "128", "--num-envs", "2", "--num-steps", "64", "--eval-episodes", "1", "--no-attention-maps"]
+    result = run_script("benchmarks/atari_phase_times.py", *argv, "--run-name", "timed", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    times = json.loads((tmp_path / "runs" / "timed" / "phase_times.json").read_text())
+    assert list(times) == ["demos", "reward", "reward_evaluation", "ppo", "policy_evaluation"]
+    results = json.loads((tmp_path / "runs" / "timed" / "results.json").read_text())
+    assert all(t > 0 for t in times.values()) and sum(times.values()) <= results["wall_time_s"]
 
 
 def test_resume_continues_ppo_from_its_checkpoint(tiny_atari_demos, tmp_path):
@@ -586,10 +642,10 @@ def test_reward_learning_killed_midway_resumes_to_the_same_net(tiny_atari_demos,
     argv = ["--demos", str(tiny_atari_demos), "--num-pairs", "3", "--reward-steps", "5"]
     args = ta.parse_args(argv)
     demos = [d for d in ta.load_demos(args.demos, ENV) if not d.extrapolation]
-    ranked = ta.ranked_pairs_by_score(demos)
-    val = ta.sample_pairs(np.array([len(d.frames) for d in demos]), ranked, 4, args, False, np.random.default_rng(0))
+    ranked, frames = ta.ranked_pairs_by_score(demos), [d.frames for d in demos]
+    val = ta.sample_pairs(np.array([len(f) for f in frames]), ranked, 4, (50, 100), False, np.random.default_rng(0))
     writer = ta.SummaryWriter(str(tmp_path / "tb"))
-    learn = functools.partial(ta.learn_reward, demos, ranked, val, mask=ta.MASKS["Breakout"], enduro=False, device="cpu")
+    learn = functools.partial(ta.learn_reward, frames, ranked, val, mask=ta.MASKS["Breakout"], device="cpu")
     torch.manual_seed(1)
     straight, straight_acc = learn(args=args, writer=writer, checkpoint_path=str(tmp_path / "a.pt"))
 
