@@ -138,7 +138,7 @@ def load_atari_demos(path, env_id):
     if "frames" in data:
         frames, ptr = data["frames"], data["episode_ptr"]
     elif "actions" in data and "episode_seed" in data:
-        frames, ptr = cached_replay(data, meta, env_id, path)
+        frames, ptr = cached_replay(path, lambda: replay_all(data, meta, env_id, path))
     else:
         raise UserError(f"'{path}' is not an Atari demo file; make one with: python gen_demos_ppo.py --env {env_id}")
     keep = np.flatnonzero(~data.get("episode_extrapolation", np.zeros(len(ptr) - 1, bool)))
@@ -153,18 +153,10 @@ def load_atari_demos(path, env_id):
     return Transitions(frames, now, first, actions), info
 
 
-def cached_replay(data, meta, env_id, path):
-    """Frames of a replay-form file (see trex_atari.py): from <file>.frames.npz when that cache was made
-    from the same file, else by replaying every episode and checking its score."""
-    with open(path, "rb") as f:
-        digest = hashlib.sha1(f.read()).hexdigest()
-    cache = os.path.splitext(path)[0] + ".frames.npz"
-    if os.path.exists(cache):
-        with np.load(cache, allow_pickle=False) as f:
-            if str(f["source_sha1"]) == digest:
-                return f["frames"], f["frame_ptr"]
+def replay_all(data, meta, env_id, path):
+    """Frames and per-episode frame offsets of every episode of a replay-form file, each score checked against the file's."""
     ptr, chunks, frame_ptr = data["episode_ptr"], [], [0]
-    print(f"replaying {len(ptr) - 1} episodes of {path} ...", flush=True)
+    print(f"replaying {len(ptr) - 1} episodes of {path} (cached afterwards) ...", flush=True)
     for i in range(len(ptr) - 1):
         env = make_atari_env(env_id)()
         obs, _ = env.reset(seed=int(data["episode_seed"][i]))
@@ -184,17 +176,7 @@ def cached_replay(data, meta, env_id, path):
             )
         chunks.append(np.asarray(frames))
         frame_ptr.append(frame_ptr[-1] + len(frames))
-    frames, frame_ptr = np.concatenate(chunks), np.asarray(frame_ptr, np.int64)
-
-    def write(p):
-        with open(p, "wb") as f:
-            np.savez_compressed(f, frames=frames, frame_ptr=frame_ptr, source_sha1=np.asarray(digest))
-
-    try:
-        save_atomic(cache, write)
-    except OSError as e:
-        print(f"note: could not cache the replayed frames at {cache} ({e})")
-    return frames, frame_ptr
+    return np.concatenate(chunks), np.asarray(frame_ptr, np.int64)
 
 
 # ---- Interaction: transitions of a policy, never paired across a reset (App. C) ----
@@ -552,6 +534,31 @@ class WarpFrame(gym.ObservationWrapper):
 
 
 # ---- input checks and files ----
+def cached_replay(path, replay):
+    """Frames and per-episode frame offsets of a replay-form demo file: from the cache <file>.frames.npz when it was made
+    from this very file (the same SHA-1), else from replay(), then cached (written atomically; a note if it cannot be)."""
+    with open(path, "rb") as f:
+        digest = hashlib.sha1(f.read()).hexdigest()
+    cache = os.path.splitext(path)[0] + ".frames.npz"
+    if os.path.exists(cache):
+        with np.load(cache, allow_pickle=False) as f:
+            if str(f["source_sha1"]) == digest:
+                return f["frames"], f["frame_ptr"]
+    frames, frame_ptr = replay()
+
+    def write(p):
+        with open(p, "wb") as f:
+            np.savez_compressed(f, frames=frames, frame_ptr=frame_ptr, source_sha1=np.asarray(digest))
+
+    try:
+        save_atomic(cache, write)
+    except OSError as e:
+        print(f"note: could not cache the replayed frames at {cache} ({e})")
+        if os.path.exists(cache + ".tmp"):
+            os.remove(cache + ".tmp")
+    return frames, frame_ptr
+
+
 def env_from_argv(argv, default):
     """The --env (or --env-id) value on the command line, read before tyro parses the rest."""
     for i, arg in enumerate(argv):

@@ -166,7 +166,7 @@ def load_atari_demos(path, env_id):
             f"'{path}' is not a replay-form Atari demo file (GAIL needs the demo actions); make one "
             f"with: python gen_demos_ppo.py --env {env_id} --rollout-from CHECKPOINT --rollout-episodes 10"
         )
-    frames, frame_ptr = cached_replay(data, meta, env_id, path)
+    frames, frame_ptr = cached_replay(path, lambda: replay_all(data, meta, env_id, path))
     keep = np.flatnonzero(~data.get("episode_extrapolation", np.zeros(len(frame_ptr) - 1, bool)))
     aptr = data["episode_ptr"]
     # the stack before each action: positions 0..T-1 of each game, the first frame repeated at the start
@@ -178,18 +178,10 @@ def load_atari_demos(path, env_id):
     return obs, actions, {"num_demos": len(keep), "best_return": float(scores.max()), "mean_return": float(scores.mean())}
 
 
-def cached_replay(data, meta, env_id, path):
-    """Frames of a replay-form file (see trex_atari.py): from <file>.frames.npz when that cache was made from the same
-    file, else by replaying every episode and checking its score."""
-    with open(path, "rb") as f:
-        digest = hashlib.sha1(f.read()).hexdigest()
-    cache = os.path.splitext(path)[0] + ".frames.npz"
-    if os.path.exists(cache):
-        with np.load(cache, allow_pickle=False) as f:
-            if str(f["source_sha1"]) == digest:
-                return f["frames"], f["frame_ptr"]
+def replay_all(data, meta, env_id, path):
+    """Frames and per-episode frame offsets of every episode of a replay-form file, each score checked against the file's."""
     ptr, chunks, frame_ptr = data["episode_ptr"], [], [0]
-    print(f"replaying {len(ptr) - 1} episodes of {path} ...", flush=True)
+    print(f"replaying {len(ptr) - 1} episodes of {path} (cached afterwards) ...", flush=True)
     for i in range(len(ptr) - 1):
         env = make_atari_env(env_id, training=False)()
         obs, _ = env.reset(seed=int(data["episode_seed"][i]))
@@ -209,17 +201,7 @@ def cached_replay(data, meta, env_id, path):
             )
         chunks.append(np.asarray(frames))
         frame_ptr.append(frame_ptr[-1] + len(frames))
-    frames, frame_ptr = np.concatenate(chunks), np.asarray(frame_ptr, np.int64)
-
-    def write(p):
-        with open(p, "wb") as f:
-            np.savez_compressed(f, frames=frames, frame_ptr=frame_ptr, source_sha1=np.asarray(digest))
-
-    try:
-        save_atomic(cache, write)
-    except OSError as e:
-        print(f"note: could not cache the replayed frames at {cache} ({e})")
-    return frames, frame_ptr
+    return np.concatenate(chunks), np.asarray(frame_ptr, np.int64)
 
 
 # ---- Discriminator D(s, a) and the GAIL reward ----
@@ -520,7 +502,7 @@ def train_gail(expert_obs, expert_actions, atari, args, device, run_dir, writer)
                 obs_rms.update(raw_obs)
             next_obs = agent_input(raw_obs, obs_rms, obs_dtype, device)  # Baselines: VecNormalize's observation normalisation
             next_disc_obs = torch.as_tensor(raw_obs, dtype=obs_dtype, device=device)  # GAIL
-            next_done = torch.Tensor(next_done).to(device)
+            next_done = torch.Tensor(next_done).to(device)  # Baselines: next_obs is normalised above
 
         # GAIL: D takes a few minibatch steps on this rollout (disc_warmup on the first one), then gives the reward
         policy = disc_obs.flatten(0, 1), disc_actions.flatten(0, 1)
@@ -807,6 +789,31 @@ class WarpFrame(gym.ObservationWrapper):
 
 
 # ---- input checks, files and resume ----
+def cached_replay(path, replay):
+    """Frames and per-episode frame offsets of a replay-form demo file: from the cache <file>.frames.npz when it was made
+    from this very file (the same SHA-1), else from replay(), then cached (written atomically; a note if it cannot be)."""
+    with open(path, "rb") as f:
+        digest = hashlib.sha1(f.read()).hexdigest()
+    cache = os.path.splitext(path)[0] + ".frames.npz"
+    if os.path.exists(cache):
+        with np.load(cache, allow_pickle=False) as f:
+            if str(f["source_sha1"]) == digest:
+                return f["frames"], f["frame_ptr"]
+    frames, frame_ptr = replay()
+
+    def write(p):
+        with open(p, "wb") as f:
+            np.savez_compressed(f, frames=frames, frame_ptr=frame_ptr, source_sha1=np.asarray(digest))
+
+    try:
+        save_atomic(cache, write)
+    except OSError as e:
+        print(f"note: could not cache the replayed frames at {cache} ({e})")
+        if os.path.exists(cache + ".tmp"):
+            os.remove(cache + ".tmp")
+    return frames, frame_ptr
+
+
 def is_atari(env_id):
     return "ale_py" in str(gym.spec(env_id).entry_point)
 

@@ -4,6 +4,10 @@ import sys
 
 import pytest
 
+# The Atari scripts set this before numpy loads, since the frame resize is a matmul whose rounding follows the number of
+# OpenBLAS threads (a few pixels in a game differ with two). Tests that replay demos in this process must match them.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -10,7 +10,8 @@ import pytest
 from conftest import REPO
 
 SCRIPTS = ("gen_demos_ppo.py", "trex_mujoco.py", "trex_atari.py", "bco.py", "gail.py")
-# code that several scripts carry: the Atari env stack, the MuJoCo env options and stages, PPO's helpers
+# code that several scripts carry: the Atari env stack, the MuJoCo env options and stages, PPO's helpers, the input
+# checks and file writing, the frame cache of replay-form Atari demo files
 SHARED_CODE = (
     "NoopReset",
     "MaxAndSkip",
@@ -22,6 +23,15 @@ SHARED_CODE = (
     "layer_init",
     "env_from_argv",
     "silence_settotalmass_warning",
+    "UserError",
+    "save_atomic",
+    "is_atari",
+    "make_mujoco_env",
+    "pearson",
+    "spearman",
+    "read_demo_file",
+    "cached_replay",
+    "write_results",
 )
 SHARED_TABLES = ("ENV_KWARGS", "STAGES", "EVAL_SEED_OFFSET")
 
@@ -66,3 +76,44 @@ def test_every_script_that_makes_mujoco_envs_carries_the_env_options():
     """A script without ENV_KWARGS would make the default Ant-v5 (105-d) and reject or misread the shipped demos."""
     for script in ("gen_demos_ppo.py", "trex_mujoco.py", "bco.py", "gail.py"):
         assert "ENV_KWARGS" in PARSED[script][1], script
+
+
+def wrapper_chain(env):
+    """The wrappers of an env, outermost first, with the settings that shape what the agent sees."""
+    chain = []
+    while hasattr(env, "env"):
+        settings = {k: getattr(env, k) for k in ("noop_max", "skip", "stack_size") if hasattr(env, k)}
+        chain.append((type(env).__name__, settings))
+        env = env.env
+    return chain
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_every_script_composes_the_same_atari_env(training):
+    """The demos' frames (gen_demos_ppo.py), the frames T-REX, BCO and GAIL learn from, and the ones their policies act
+    on must come from one env stack: the same wrappers in the same order, and the same first frames from one seed."""
+    import bco
+    import gail
+    import gen_demos_ppo
+    import trex_atari
+
+    makers = {
+        "gen_demos_ppo.py": gen_demos_ppo.make_atari_env,
+        "trex_atari.py": trex_atari.make_env,
+        "gail.py": gail.make_atari_env,
+    }
+    envs = {script: make("BreakoutNoFrameskip-v4", training)() for script, make in makers.items()}
+    if not training:  # BCO plays and is evaluated on full games only
+        envs["bco.py"] = bco.make_atari_env("BreakoutNoFrameskip-v4")()
+    chains = {script: wrapper_chain(env) for script, env in envs.items()}
+    assert len({str(chain) for chain in chains.values()}) == 1, chains
+    assert ("EpisodicLife", {}) in chains["trex_atari.py"] if training else ("EpisodicLife", {}) not in chains["gail.py"]
+    frames = {}
+    for script, env in envs.items():
+        obs, _ = env.reset(seed=3)
+        for _ in range(20):
+            obs, *_ = env.step(1)
+        frames[script] = obs
+        env.close()
+    first = next(iter(frames.values()))
+    assert all((f == first).all() for f in frames.values())
