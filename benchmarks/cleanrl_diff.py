@@ -3,8 +3,8 @@
 Takes the `for iteration in range(...)` block of each script and of the CleanRL file it follows
 (ppo_continuous_action.py for MuJoCo, ppo_atari.py for Atari), compares them line by line (indentation removed), and
 prints the lines each side has that the other has not. Every line a script adds should carry one of the markers
-(`# T-REX:`, `# GAIL:`, `# BCO:`, `# demos:`, `# Baselines:`, `# resume:`, `# speed:`, `# log:`), on itself or on the
-comment line above it, or on the added line that opens its block; the unmarked ones are listed.
+(`# T-REX:`, `# GAIL:`, `# BCO:`, `# demos:`, `# Baselines:`, `# resume:`, `# speed:`, `# log:`): on itself, on a
+comment above it in the same paragraph, or on the added line that opens its block; the unmarked ones are listed.
 
     git clone https://github.com/vwxyzjn/cleanrl /tmp/cleanrl
     python benchmarks/cleanrl_diff.py --cleanrl /tmp/cleanrl
@@ -62,25 +62,30 @@ def plain(text):
 
 
 def compare(ours, theirs):
-    """(lines added, lines removed, added lines with no marker on themselves or on the added line that opens their block)."""
+    """(lines added, lines removed, added lines that no marker covers). A marker covers its own line; a comment line
+    with a marker covers the lines below it up to the next blank line or dedent; a marked line that opens a block (a
+    deeper-indented line follows) covers that block."""
     matcher = difflib.SequenceMatcher(None, [plain(t) for _, t in ours], [plain(t) for _, t in theirs], autojunk=False)
-    added = removed = 0
-    unmarked = []
+    added_at, removed = set(), 0
     for op, i1, i2, j1, j2 in matcher.get_opcodes():
-        if op == "equal":
+        if op != "equal":
+            added_at |= {i for i in range(i1, i2) if ours[i][1]}
+            removed += j2 - j1
+    covered, cover_indent, unmarked = {}, None, []
+    for i, (indent, text) in enumerate(ours):
+        if not text:
+            cover_indent = None
             continue
-        removed += j2 - j1
-        added += sum(1 for _, text in ours[i1:i2] if text)
-        covered = []  # (indent, covered) of the added lines above, in this hunk
-        for n, (indent, text) in enumerate(ours[i1:i2], i1):
-            if not text or text.startswith("#"):
-                continue
-            opener = next((c for ind, c in reversed(covered) if ind < indent), False)
-            above = n > 0 and ours[n - 1][1].startswith("#") and bool(MARKER.search(ours[n - 1][1]))
-            covered.append((indent, bool(MARKER.search(text)) or opener or above))
-            if not covered[-1][1]:
-                unmarked.append(text)
-    return added, removed, unmarked
+        if text.startswith("#"):
+            cover_indent = indent if MARKER.search(text) else cover_indent
+            continue
+        if cover_indent is not None and indent < cover_indent:
+            cover_indent = None
+        opener = next((j for j in sorted(covered, reverse=True) if ours[j][0] < indent), None)
+        covered[i] = bool(MARKER.search(text)) or cover_indent is not None or (opener is not None and covered[opener])
+        if i in added_at and not covered[i]:
+            unmarked.append(text)
+    return len(added_at), removed, unmarked
 
 
 def main():

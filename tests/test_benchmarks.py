@@ -479,3 +479,22 @@ def test_mujoco_speed_reads_cleanrls_last_sps_line_of_the_same_step_count(tmp_pa
         "print('SPS: 900')\nprint('global_step=2048, episodic_return=[3.]')\nprint('SPS: 1234')\n"
     )
     assert mujoco_sps.cleanrl_sps(mujoco_sps.Args(env="Hopper-v5", iterations=3, cleanrl=str(fake))) == 1234.0
+
+
+def test_cleanrl_diff_flags_an_added_line_without_a_marker_and_accepts_marked_blocks(tmp_path):
+    spec = importlib.util.spec_from_file_location("cleanrl_diff", os.path.join(REPO, "benchmarks", "cleanrl_diff.py"))
+    cleanrl_diff = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cleanrl_diff)
+    theirs = "for iteration in range(1, args.num_iterations + 1):\n    x = f(args.batch_size)\n    y = g(x).to(device)\n"
+    ours = (
+        "for iteration in range(1, num_iterations + 1):\n    x = f(batch_size)\n    y = g(x)\n"
+        "    z = h(y)  # T-REX: the learned reward\n    # resume: a block under one marker\n    w = 1\n    v = 2\n\n"
+        "    if w:  # log:\n        print(w)\n    u = 3\n"
+    )
+    (tmp_path / "theirs.py").write_text(theirs)
+    (tmp_path / "ours.py").write_text(ours)
+    [block_theirs] = cleanrl_diff.loop_blocks(str(tmp_path / "theirs.py"))
+    [block_ours] = cleanrl_diff.loop_blocks(str(tmp_path / "ours.py"))
+    added, removed, unmarked = cleanrl_diff.compare(block_ours, block_theirs)
+    # local names for CleanRL's run-time sizes and a CPU-only .to(device) are no differences; u = 3 is the one unmarked
+    assert (added, removed, unmarked) == (7, 0, ["u = 3"])  # the marker comment counts as an added line
