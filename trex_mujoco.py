@@ -500,7 +500,6 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    torch.set_num_threads(1)  # speed: small MLPs run fastest on one thread
     autoreset = gym.vector.AutoresetMode.SAME_STEP  # Baselines: s_{t+1} of a last step is final_obs, reset in the step
     envs = gym.vector.SyncVectorEnv([make_env(args.env) for _ in range(args.num_envs)], autoreset_mode=autoreset)
     low, high = envs.single_action_space.low, envs.single_action_space.high
@@ -736,6 +735,7 @@ def run(args):
     # PPO on the learned reward, then the policy's evaluation
     policy_metrics, total_steps = None, 0
     if not args.reward_only:
+        torch.set_num_threads(1)  # speed: PPO's small MLPs run fastest on one thread
         agent, obs_rms, total_steps = train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer)
         save_policy(os.path.join(run_dir, "policy.pt"), agent, obs_rms, args.env)
         eval_seed = args.seed * 1000 + EVAL_SEED_OFFSET
