@@ -259,7 +259,7 @@ def pair_accuracy(ensemble, obs_flat, pairs, snippet_len):
     with torch.inference_mode():
         starts, lengths = np.concatenate([start_a, start_b], 1), np.concatenate([len_a, len_b], 1)
         ret_a, ret_b = snippet_returns(ensemble, obs_flat, starts, lengths, snippet_len).chunk(2, 1)
-    return ((ret_b > ret_a).long() == torch.as_tensor(label)).float().mean(-1).numpy()
+    return ((ret_b > ret_a).long() == torch.as_tensor(np.array(label))).float().mean(-1).numpy()
 
 
 def learn_reward(demos, ranks, val_pairs, writer, seed, ensemble_size, num_pairs, snippet_len, snippet_mode, steps,
