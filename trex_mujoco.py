@@ -262,17 +262,12 @@ def pair_accuracy(ensemble, obs_flat, pairs, snippet_len):
     return ((ret_b > ret_a).long() == torch.as_tensor(np.array(label))).float().mean(-1).numpy()
 
 
-def learn_reward(demos, ranks, val_pairs, writer, seed, ensemble_size, num_pairs, snippet_len, snippet_mode, steps,
-                 batch_size, lr, l2):  # fmt: skip
-    """Reward inference (paper §4, §5.1): each member on its own random pairs and minibatches, Adam, L2 on the weights
-    (the authors' code); all members in one stacked model. Returns the ensemble, with the std of each member over the
-    demo states; val_pairs (shared by the members) only show progress."""
-    obs_flat, lengths, offsets, episodes = flatten_demos(demos)
+def learn_reward(obs_flat, train_pairs, val_pairs, writer, seed, snippet_len, steps, batch_size, lr, l2):
+    """Reward inference (paper §4, §5.1): member k on its own random pairs train_pairs[k] (as sample_pairs returns them)
+    and minibatches, Adam, L2 on the weights (the authors' code); all members in one stacked model. Returns the
+    ensemble, with the std of each member over the demo states; val_pairs (shared by the members) only show progress."""
+    ensemble_size, num_pairs = len(train_pairs), len(train_pairs[0][0])
     ensemble = RewardEnsemble(obs_flat.shape[1], ensemble_size, seed)
-    train_pairs = []
-    for k in range(ensemble_size):  # member k's pairs depend on (seed, k) only
-        rng = np.random.default_rng([seed, k])
-        train_pairs.append(sample_pairs(lengths, offsets, episodes, ranks, num_pairs, snippet_len, snippet_mode, rng))
     start_a, len_a, start_b, len_b, label = [np.stack(field) for field in zip(*train_pairs)]  # each (K, num_pairs)
     minibatch_rngs = [np.random.default_rng([seed, k, 1]) for k in range(ensemble_size)]
     optimizer = optim.Adam(ensemble.parameters(), lr=lr)
@@ -713,12 +708,16 @@ def run(args):
     reward_path = os.path.join(run_dir, "reward_model.pt")
     reward_source = args.reward_model or (reward_path if args.resume and os.path.exists(reward_path) else None)
     obs_flat, lengths, offsets, episodes = flatten_demos(train_demos)
+    sample = (lengths, offsets, episodes, ranks)
     rng = np.random.default_rng([args.seed, 99])  # validation pairs: one set for every member, learned or loaded
-    val_pairs = sample_pairs(lengths, offsets, episodes, ranks, args.num_val_pairs, args.snippet_len, args.snippet_mode, rng)
+    val_pairs = sample_pairs(*sample, args.num_val_pairs, args.snippet_len, args.snippet_mode, rng)
     if reward_source is None:
+        # member k's pairs depend on (seed, k) only
+        rngs = [np.random.default_rng([args.seed, k]) for k in range(args.ensemble_size)]
+        train_pairs = [sample_pairs(*sample, args.num_pairs, args.snippet_len, args.snippet_mode, rng) for rng in rngs]
         ensemble = learn_reward(
-            train_demos, ranks, val_pairs, writer, args.seed, args.ensemble_size, args.num_pairs, args.snippet_len,
-            args.snippet_mode, args.reward_steps, args.reward_batch_size, args.reward_lr, args.reward_l2
+            obs_flat, train_pairs, val_pairs, writer, args.seed, args.snippet_len, args.reward_steps,
+            args.reward_batch_size, args.reward_lr, args.reward_l2
         )  # fmt: skip
     else:
         ensemble = load_reward_model(reward_source, args.env, obs_dim)

@@ -97,11 +97,14 @@ def reward_learning_step_time(args, threads):
 
     start = time.time()
     a = run_args
-    _, lengths, offsets, episodes = tm.flatten_demos(train)
-    val_pairs = tm.sample_pairs(lengths, offsets, episodes, np.arange(len(train)), 10, 40, "episode", np.random.default_rng(0))
+    obs_flat, lengths, offsets, episodes = tm.flatten_demos(train)
+    sample = (lengths, offsets, episodes, np.arange(len(train)))
+    val_pairs = tm.sample_pairs(*sample, 10, 40, "episode", np.random.default_rng(0))
+    rngs = [np.random.default_rng([a.seed, k]) for k in range(a.ensemble_size)]
+    train_pairs = [tm.sample_pairs(*sample, a.num_pairs, a.snippet_len, a.snippet_mode, rng) for rng in rngs]
     tm.learn_reward(
-        train, np.arange(len(train)), val_pairs, NullWriter(), a.seed, a.ensemble_size, a.num_pairs, a.snippet_len,
-        a.snippet_mode, a.reward_steps, a.reward_batch_size, a.reward_lr, a.reward_l2,
+        obs_flat, train_pairs, val_pairs, NullWriter(), a.seed, a.snippet_len, a.reward_steps, a.reward_batch_size,
+        a.reward_lr, a.reward_l2,
     )  # fmt: skip
     seconds = (time.time() - start) / args.reward_steps
     obs_dim = train[0].obs.shape[1]

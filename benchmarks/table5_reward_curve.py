@@ -117,9 +117,12 @@ def main():
         lengths, offsets, episodes, ranks, args.num_val_pairs, args.snippet_len, args.snippet_mode, rng
     )
     a = args
+    rngs = [np.random.default_rng([a.seed, k]) for k in range(a.ensemble_size)]  # the training pairs of trex_mujoco.run
+    sample = (lengths, offsets, episodes, ranks)
+    train_pairs = [tm.sample_pairs(*sample, a.num_pairs, a.snippet_len, a.snippet_mode, rng) for rng in rngs]
     ensemble = tm.learn_reward(
-        train_demos, ranks, val_pairs, probe, a.seed, a.ensemble_size, a.num_pairs, a.snippet_len, a.snippet_mode,
-        a.reward_steps, a.reward_batch_size, a.reward_lr, a.reward_l2,
+        obs_flat, train_pairs, val_pairs, probe, a.seed, a.snippet_len, a.reward_steps, a.reward_batch_size, a.reward_lr,
+        a.reward_l2,
     )  # fmt: skip
     val_acc = tm.pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
     tm.RewardEnsemble = Spy.__mro__[1]

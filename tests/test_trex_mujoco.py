@@ -21,9 +21,12 @@ def learn(demos, ranks, args):
     val_pairs = tm.sample_pairs(
         lengths, offsets, episodes, ranks, args.num_val_pairs, args.snippet_len, args.snippet_mode, rng
     )
+    sample = (lengths, offsets, episodes, ranks)
+    rngs = [np.random.default_rng([args.seed, k]) for k in range(args.ensemble_size)]
+    train_pairs = [tm.sample_pairs(*sample, args.num_pairs, args.snippet_len, args.snippet_mode, rng) for rng in rngs]
     ensemble = tm.learn_reward(
-        demos, ranks, val_pairs, _NullWriter(), args.seed, args.ensemble_size, args.num_pairs, args.snippet_len,
-        args.snippet_mode, args.reward_steps, args.reward_batch_size, args.reward_lr, args.reward_l2,
+        obs_flat, train_pairs, val_pairs, _NullWriter(), args.seed, args.snippet_len, args.reward_steps,
+        args.reward_batch_size, args.reward_lr, args.reward_l2,
     )  # fmt: skip
     return ensemble, tm.pair_accuracy(ensemble, obs_flat, val_pairs, args.snippet_len).tolist()
 
