@@ -332,46 +332,45 @@ def pair_accuracy(net, demos_frames, pairs, mask, device, chunk=16):
 
 
 # ---- Reward learning (paper §5.2: Adam, one pair per step) ----
-def learn_reward(frames, ranked_pairs, val_pairs, mask, args, device, writer, checkpoint_path):
-    """Train a reward net on args.num_pairs snippet pairs of the demos' frames; returns it and its accuracy on the
-    held-out val_pairs. Every REWARD_LOG_EVERY steps it checkpoints to checkpoint_path, which --resume continues from
-    (Enduro mode's whole trajectories take hours on a CPU)."""
-    lengths, snippet_len = np.array([len(f) for f in frames]), (args.min_snippet_len, args.max_snippet_len)
-    pair_rng = np.random.default_rng([args.seed, 1])
-    train = sample_pairs(lengths, ranked_pairs, args.num_pairs, snippet_len, args.enduro_mode, pair_rng)
+def learn_reward(frames, train_pairs, val_pairs, mask, device, writer, seed, steps, batch_size, lr, checkpoint_path):
+    """Train a reward net on the snippet pairs train_pairs (a, b, labels, as sample_pairs returns them) of the demos'
+    frames; returns it and its accuracy on the held-out val_pairs. Every REWARD_LOG_EVERY steps it checkpoints to
+    checkpoint_path, and continues from it if it exists (only --resume reaches a run folder that holds one: Enduro
+    mode's whole trajectories take hours on a CPU)."""
+    a, b, pair_labels = train_pairs
     net = RewardNet().to(device, memory_format=torch.channels_last)  # channels_last: faster convs on a CPU
-    optimizer = optim.Adam(net.parameters(), lr=args.reward_lr)
-    order, rng, first_step = np.array([], np.int64), np.random.default_rng([args.seed, 3]), 1
-    if args.resume and os.path.exists(checkpoint_path):  # resume: the net, its optimizer and the pair order
+    optimizer = optim.Adam(net.parameters(), lr=lr)
+    order, rng, first_step = np.array([], np.int64), np.random.default_rng([seed, 3]), 1
+    if os.path.exists(checkpoint_path):  # resume: the net, its optimizer and the pair order
         checkpoint = load_checkpoint(checkpoint_path, device, net=net, optimizer=optimizer)
         order, rng.bit_generator.state, first_step = checkpoint["order"], checkpoint["rng"], checkpoint["step"] + 1
         print(f"resumed reward learning at step {first_step}")
     running_loss, running_acc, t0 = 0.0, 0.0, time.time()
-    for step in range(first_step, args.reward_steps + 1):
-        if len(order) < args.reward_batch_size:  # epochs over the pairs, reshuffled each time
-            order = np.concatenate([order, rng.permutation(args.num_pairs)])
-        batch, order = order[: args.reward_batch_size], order[args.reward_batch_size :]
-        returns = snippet_returns(net, frames, np.concatenate([train[0][batch], train[1][batch]]), mask, device)
+    for step in range(first_step, steps + 1):
+        if len(order) < batch_size:  # epochs over the pairs, reshuffled each time
+            order = np.concatenate([order, rng.permutation(len(pair_labels))])
+        batch, order = order[:batch_size], order[batch_size:]
+        returns = snippet_returns(net, frames, np.concatenate([a[batch], b[batch]]), mask, device)
         returns_a, returns_b = returns[: len(batch)], returns[len(batch) :]
-        labels = torch.as_tensor(train[2][batch], device=device)
+        labels = torch.as_tensor(pair_labels[batch], device=device)
         loss = trex_loss(returns_a, returns_b, labels)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         running_loss += loss.item()
         running_acc += ((returns_b > returns_a).long() == labels).float().mean().item()
-        if step % REWARD_LOG_EVERY == 0 or step == args.reward_steps:
+        if step % REWARD_LOG_EVERY == 0 or step == steps:
             n = step % REWARD_LOG_EVERY or REWARD_LOG_EVERY
             writer.add_scalar("losses/reward_loss", running_loss / n, step)
             writer.add_scalar("reward/train_accuracy", running_acc / n, step)
             progress = f"loss {running_loss / n:.4f} train acc {running_acc / n:.3f} ({time.time() - t0:.0f} s)"
-            print(f"reward step {step:6d}/{args.reward_steps} {progress}", flush=True)
+            print(f"reward step {step:6d}/{steps} {progress}", flush=True)
             running_loss, running_acc = 0.0, 0.0
             state = {"order": order, "rng": rng.bit_generator.state, "step": step}
             save_checkpoint(checkpoint_path, net=net, optimizer=optimizer, **state)  # resume: checkpoint
     net = net.to(memory_format=torch.contiguous_format)  # as a reloaded reward_model.pt: the same r_hat to the bit
     val_accuracy = pair_accuracy(net, frames, val_pairs, mask, device)
-    writer.add_scalar("reward/val_accuracy", val_accuracy, args.reward_steps)
+    writer.add_scalar("reward/val_accuracy", val_accuracy, steps)
     return net, val_accuracy
 
 
@@ -790,7 +789,12 @@ def run(args, make_envs=make_vector_env):
     lengths, rng = np.array([len(f) for f in frames]), np.random.default_rng([args.seed, 2])
     val_pairs = sample_pairs(lengths, ranked_pairs, args.num_val_pairs, snippet_len, args.enduro_mode, rng)
     if net is None:
-        net, val_accuracy = learn_reward(frames, ranked_pairs, val_pairs, mask, args, device, writer, reward_checkpoint_path)
+        rng = np.random.default_rng([args.seed, 1])
+        train_pairs = sample_pairs(lengths, ranked_pairs, args.num_pairs, snippet_len, args.enduro_mode, rng)
+        net, val_accuracy = learn_reward(
+            frames, train_pairs, val_pairs, mask, device, writer, args.seed, args.reward_steps, args.reward_batch_size,
+            args.reward_lr, reward_checkpoint_path
+        )  # fmt: skip
         save_reward_model(reward_path, net, args.env)
         os.remove(reward_checkpoint_path)  # resume: from here on a resumed run loads reward_model.pt
     else:

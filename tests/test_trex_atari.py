@@ -637,17 +637,21 @@ def test_resume_continues_ppo_from_its_checkpoint(tiny_atari_demos, tmp_path):
 
 def test_reward_learning_killed_midway_resumes_to_the_same_net(tiny_atari_demos, tmp_path, monkeypatch):
     """A kill after step 3 of 5 (checkpoints every 2 steps, 3 pairs an epoch, so the resumed steps start a new epoch's
-    order) and a --resume give the net of an uninterrupted run, bit for bit; without --resume the folder is refused."""
+    order) and a second call on the checkpoint give the net of an uninterrupted run, bit for bit; without --resume the
+    run folder that holds the checkpoint is refused."""
     monkeypatch.setattr(ta, "REWARD_LOG_EVERY", 2)
     argv = ["--demos", str(tiny_atari_demos), "--num-pairs", "3", "--reward-steps", "5"]
     args = ta.parse_args(argv)
     demos = [d for d in ta.load_demos(args.demos, ENV) if not d.extrapolation]
     ranked, frames = ta.ranked_pairs_by_score(demos), [d.frames for d in demos]
-    val = ta.sample_pairs(np.array([len(f) for f in frames]), ranked, 4, (50, 100), False, np.random.default_rng(0))
+    lengths = np.array([len(f) for f in frames])
+    val = ta.sample_pairs(lengths, ranked, 4, (50, 100), False, np.random.default_rng(0))
+    train = ta.sample_pairs(lengths, ranked, args.num_pairs, (50, 100), False, np.random.default_rng([args.seed, 1]))
     writer = ta.SummaryWriter(str(tmp_path / "tb"))
-    learn = functools.partial(ta.learn_reward, frames, ranked, val, mask=ta.MASKS["Breakout"], device="cpu")
+    tail = (args.seed, args.reward_steps, args.reward_batch_size, args.reward_lr)
+    learn = functools.partial(ta.learn_reward, frames, train, val, ta.MASKS["Breakout"], "cpu", writer, *tail)
     torch.manual_seed(1)
-    straight, straight_acc = learn(args=args, writer=writer, checkpoint_path=str(tmp_path / "a.pt"))
+    straight, straight_acc = learn(str(tmp_path / "a.pt"))
 
     real_loss, calls = ta.trex_loss, []
 
@@ -660,13 +664,11 @@ def test_reward_learning_killed_midway_resumes_to_the_same_net(tiny_atari_demos,
     monkeypatch.setattr(ta, "trex_loss", killed_at_step_4)
     torch.manual_seed(1)
     with pytest.raises(KeyboardInterrupt):
-        learn(args=args, writer=writer, checkpoint_path=str(tmp_path / "b.pt"))
+        learn(str(tmp_path / "b.pt"))
     monkeypatch.setattr(ta, "trex_loss", real_loss)
     assert torch.load(tmp_path / "b.pt", weights_only=False)["step"] == 2
     torch.manual_seed(2)  # the resumed net's initial weights are replaced by the checkpoint's
-    resumed, resumed_acc = learn(
-        args=ta.parse_args([*argv, "--resume"]), writer=writer, checkpoint_path=str(tmp_path / "b.pt")
-    )
+    resumed, resumed_acc = learn(str(tmp_path / "b.pt"))
     writer.close()
     assert resumed_acc == straight_acc
     assert all(torch.equal(x, y) for x, y in zip(straight.state_dict().values(), resumed.state_dict().values()))
