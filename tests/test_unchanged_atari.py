@@ -6,41 +6,19 @@ times, and the pixels of the two figures.
 
 GOLDEN_RECORD=1 writes the golden file instead; GOLDEN_EXACT=1 asks for exact equality."""
 
-import glob
 import json
 import os
 
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import trex_atari as ta
-from conftest import REPO, run_script
+from conftest import REPO
+from golden_files import compare_golden, flat_numbers, script_run, stats, tb_scalars
 
 GOLDEN = os.path.join(REPO, "tests", "golden", "atari.json")
-SKIP_RESULTS = {"wall_time_s", "cpu_time_s", "phase_wall_time_s", "command", "args"}
 ALE_VARIANT = os.path.join(REPO, "benchmarks", "atari_ale_vector_env.py")  # --vector-env ale before the refactor
-
-
-def stats(x):
-    """Size, sum, absolute sum and position-weighted sum of an array: any changed value or order shows."""
-    x = np.asarray(x, np.float64).ravel()
-    return [float(len(x)), float(x.sum()), float(np.abs(x).sum()), float((x * np.arange(1, len(x) + 1)).sum())]
-
-
-def flat_numbers(value, prefix, out):
-    if isinstance(value, dict):
-        for k, v in value.items():
-            if k not in SKIP_RESULTS:
-                flat_numbers(v, f"{prefix}.{k}", out)
-    elif isinstance(value, (list, tuple)):
-        for i, v in enumerate(value):
-            flat_numbers(v, f"{prefix}[{i}]", out)
-    elif isinstance(value, bool) or value is None:
-        out[prefix] = [float(bool(value)), float(value is None)]
-    elif isinstance(value, (int, float)):
-        out[prefix] = [float(value)]
 
 
 def collect_run(run_dir, name, out):
@@ -53,35 +31,7 @@ def collect_run(run_dir, name, out):
     for figure in ("extrapolation.png", "attention.png"):
         if os.path.exists(os.path.join(run_dir, figure)):
             out[f"{name}.{figure}"] = stats(plt.imread(os.path.join(run_dir, figure)))
-    for events in sorted(glob.glob(os.path.join(run_dir, "events.out.tfevents.*"))):
-        acc = EventAccumulator(events)
-        acc.Reload()
-        for tag in acc.Tags()["scalars"]:
-            if tag != "charts/SPS":
-                scalars = acc.Scalars(tag)
-                out[f"{name}.tb.{tag}"] = [float(s.value) for s in scalars] + [float(s.step) for s in scalars]
-
-
-def atari_run(tmp_path, name, *args, script="trex_atari.py"):
-    result = run_script(script, *args, "--run-name", name, cwd=tmp_path)
-    assert result.returncode == 0, result.stderr
-    return str(tmp_path / "runs" / name)
-
-
-def compare(out):
-    if os.environ.get("GOLDEN_RECORD"):
-        os.makedirs(os.path.dirname(GOLDEN), exist_ok=True)
-        with open(GOLDEN + ".tmp", "w") as f:
-            json.dump(out, f, indent=0, sort_keys=True)
-        os.replace(GOLDEN + ".tmp", GOLDEN)
-        return
-    golden = json.load(open(GOLDEN))
-    assert sorted(out) == sorted(golden), set(out) ^ set(golden)
-    for key, value in golden.items():
-        if os.environ.get("GOLDEN_EXACT"):
-            assert out[key] == value, key
-        else:
-            np.testing.assert_allclose(out[key], value, rtol=1e-5, atol=1e-6, err_msg=key)
+    tb_scalars(run_dir, name, out)
 
 
 def test_tiny_atari_runs_give_the_recorded_numbers(tiny_atari_demos, tmp_path, monkeypatch):
@@ -92,7 +42,8 @@ def test_tiny_atari_runs_give_the_recorded_numbers(tiny_atari_demos, tmp_path, m
     out = {}
     common = ["--demos", demos_path, "--num-envs", "2", "--eval-episodes", "1"]
     tiny_ppo = ["--total-timesteps", "256", "--num-steps", "128"]
-    gt = atari_run(tmp_path, "gt", *common, *tiny_ppo, "--num-pairs", "40", "--num-val-pairs", "20", "--reward-steps", "40")
+    gt_args = [*common, *tiny_ppo, "--num-pairs", "40", "--num-val-pairs", "20", "--reward-steps", "40"]
+    gt = script_run("trex_atari.py", tmp_path, "gt", *gt_args)
     # the demos as the script replayed them (its frames cache): it resizes frames with one OpenBLAS thread, which this
     # process, where numpy was loaded first, cannot promise (a few pixels round the other way with more threads)
     for d in ta.load_demos(demos_path, "BreakoutNoFrameskip-v4"):
@@ -100,17 +51,18 @@ def test_tiny_atari_runs_give_the_recorded_numbers(tiny_atari_demos, tmp_path, m
     collect_run(gt, "gt", out)
     enduro = ["--enduro-mode", "--num-pairs", "20", "--num-val-pairs", "10", "--reward-steps", "20"]
     enduro += ["--reward-batch-size", "2"]
-    collect_run(atari_run(tmp_path, "enduro", *common, *enduro, "--reward-only", "--no-attention-maps"), "enduro", out)
+    enduro += ["--reward-only", "--no-attention-maps"]
+    collect_run(script_run("trex_atari.py", tmp_path, "enduro", *common, *enduro), "enduro", out)
     labels = tmp_path / "labels.csv"
     labels.write_text("A,B,label\n00001,00002,1\n00003,00002,1\n00001,00003,0\n")
     prefs = ["--preferences", str(labels), "--seed", "3", "--min-snippet-len", "10", "--max-snippet-len", "30"]
     rewards = ["--num-pairs", "30", "--num-val-pairs", "10", "--reward-steps", "30", "--reward-only", "--no-attention-maps"]
-    collect_run(atari_run(tmp_path, "prefs", *common, *prefs, *rewards), "prefs", out)
+    collect_run(script_run("trex_atari.py", tmp_path, "prefs", *common, *prefs, *rewards), "prefs", out)
     ale = [*common, "--reward-model", os.path.join(gt, "reward_model.pt"), "--no-attention-maps", "--save-every", "1"]
     ale += ["--total-timesteps", "256", "--anneal-timesteps", "1024", "--num-steps", "64", "--num-val-pairs", "20"]
     if os.path.exists(ALE_VARIANT):
-        ale_dir = atari_run(tmp_path, "ale", *ale, script=ALE_VARIANT)
+        ale_dir = script_run(ALE_VARIANT, tmp_path, "ale", *ale)
     else:
-        ale_dir = atari_run(tmp_path, "ale", *ale, "--vector-env", "ale")
+        ale_dir = script_run("trex_atari.py", tmp_path, "ale", *ale, "--vector-env", "ale")
     collect_run(ale_dir, "ale", out)
-    compare(out)
+    compare_golden(out, GOLDEN)
