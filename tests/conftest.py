@@ -1,3 +1,6 @@
+import contextlib
+import importlib
+import io
 import os
 import subprocess
 import sys
@@ -16,6 +19,31 @@ def run_script(script, *args, cwd):
     return subprocess.run(
         [sys.executable, os.path.join(REPO, script), *args], cwd=cwd, capture_output=True, text=True, timeout=300
     )
+
+
+class _Utf8StringIO(io.StringIO):
+    encoding = "utf-8"  # as a pipe's: tyro's help then draws its boxes as it does for run_script
+
+
+def run_main(script, *args, cwd):
+    """Run a script's main() in this process, as `python <script> args` in cwd would run it: its exit status, stdout and
+    stderr as a CompletedProcess. No interpreter start-up and no imports, so a fraction of run_script's time: for checks
+    that end before any work (bad input, --help)."""
+    module = importlib.import_module(os.path.basename(script).removesuffix(".py"))
+    out, err, code = _Utf8StringIO(), _Utf8StringIO(), 0
+    argv, old_cwd = sys.argv, os.getcwd()
+    sys.argv = [os.path.join(REPO, script), *args]
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            module.main()
+    except SystemExit as e:  # sys.exit("message") prints the message and exits with status 1, as Python does
+        code = e.code if isinstance(e.code, int) else int(e.code is not None)
+        err.write("" if isinstance(e.code, int) or e.code is None else f"{e.code}\n")
+    finally:
+        sys.argv = argv
+        os.chdir(old_cwd)
+    return subprocess.CompletedProcess([script, *args], code, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(scope="session")

@@ -1,14 +1,12 @@
 import json
 import os
 import re
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
 
-from conftest import REPO, run_script
+from conftest import REPO, run_main, run_script
 
 HOPPER = os.path.join(REPO, "demos", "Hopper-v5.npz")
 TINY = ["--pre-steps", "2000", "--idm-steps", "1500", "--bc-steps", "300", "--eval-episodes", "2"]
@@ -75,14 +73,9 @@ def test_tiny_atari_run_with_a_post_demonstration_round(tiny_atari_demos, tmp_pa
 
 
 @pytest.mark.parametrize("env, episodes", [("Hopper-v5", "5"), ("BreakoutNoFrameskip-v4", "30")])
-def test_help_shows_the_env_defaults(env, episodes):
-    result = subprocess.run(
-        [sys.executable, os.path.join(REPO, "bco.py"), "--env", env, "--help"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env={**os.environ, "COLUMNS": "400"},
-    )
+def test_help_shows_the_env_defaults(env, episodes, tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "400")
+    result = run_main("bco.py", "--env", env, "--help", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert re.search(rf"\(default: {episodes}\)\s*│", next(line for line in lines if "--eval-episodes INT" in line))
@@ -111,8 +104,8 @@ def test_help_shows_the_env_defaults(env, episodes):
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
     (tmp_path / "notes.txt").write_text("a text file, not a demo file\n")
     args = [str(tmp_path / "notes.txt") if a == "TEXT" else a for a in args]
-    result = run_script("bco.py", *args, "--run-name", "bad", cwd=tmp_path)
-    assert result.returncode != 0
+    result = run_main("bco.py", *args, "--run-name", "bad", cwd=tmp_path)
+    assert result.returncode == 1
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
     assert not (tmp_path / "runs").exists()

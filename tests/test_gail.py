@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import gail
-from conftest import REPO, run_script
+from conftest import REPO, run_main, run_script
 
 HALFCHEETAH = os.path.join(REPO, "demos", "HalfCheetah-v5.npz")
 
@@ -196,8 +196,8 @@ def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
     (tmp_path / "notes.txt").write_text("a text file, not a demo file\n")
     args = [str(tmp_path / "notes.txt") if a == "TEXT" else a for a in args]
     args += [] if "--run-name" in args else ["--run-name", "bad"]
-    result = run_script("gail.py", *args, cwd=tmp_path)
-    assert result.returncode != 0
+    result = run_main("gail.py", *args, cwd=tmp_path)
+    assert result.returncode == 1
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
     assert not (tmp_path / "runs").exists()

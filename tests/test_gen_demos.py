@@ -1,7 +1,6 @@
 import json
 import os
 import re
-import subprocess
 import sys
 
 import numpy as np
@@ -9,7 +8,7 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from conftest import REPO, run_script
+from conftest import run_main, run_script
 
 TINY_PPO = ["--env", "Hopper-v5", "--num-steps", "256", "--num-minibatches", "4", "--min-demo-steps", "300"]
 CLEANRL_TAGS = {
@@ -149,14 +148,9 @@ def test_atari_demo_file_snapshots_and_cleanrl_tags(tiny_atari_demos):
         ("SeaquestNoFrameskip-v4", {"demo-updates": "10 15 20 25 30 35 40 45 50 55 60 65"}),
     ],
 )
-def test_help_shows_the_env_defaults(env, expected):
-    result = subprocess.run(
-        [sys.executable, os.path.join(REPO, "gen_demos_ppo.py"), "--env", env, "--help"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env={**os.environ, "COLUMNS": "400"},
-    )
+def test_help_shows_the_env_defaults(env, expected, tmp_path, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "400")
+    result = run_main("gen_demos_ppo.py", "--env", env, "--help", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     # one entry per option ("--name TYPE  doc (default: X)", over one or two lines); the last default is tyro's
     text = " ".join(line.strip("│ ") for line in result.stdout.splitlines())
@@ -285,9 +279,7 @@ def test_bad_agc_dataset_is_one_clear_error(tmp_path, case, expected):
         os.remove(root / "screens" / "pinball" / "4" / "6.png")
     if case == "not an agc game":
         env = "BreakoutNoFrameskip-v4"
-    result = run_script(
-        "gen_demos_ppo.py", "--env", env, "--agc-dir", str(root), "--out", str(tmp_path / "o.npz"), cwd=tmp_path
-    )
+    result = run_main("gen_demos_ppo.py", "--env", env, "--agc-dir", str(root), "--out", str(tmp_path / "o.npz"), cwd=tmp_path)
     assert result.returncode == 1
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr

@@ -13,7 +13,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import trex_atari as ta
-from conftest import REPO, run_script
+from conftest import REPO, run_main, run_script
 
 # the authors' published reward nets and human labels (github.com/hiwonjoon/ICML2019-TREX, MIT), shipped in the repo
 REFERENCE = os.path.join(REPO, "reference", "icml2019_trex")
@@ -249,9 +249,9 @@ SHIPPED_ATARI = sorted(
 )
 
 
-# replay runs at about 700 agent steps/s on one core here (Seaquest's last 3 games, 3,276 steps in 4.8 s), so a file
-# of more steps than this takes over a minute to replay whole; its first and last games are replayed instead
-REPLAY_STEPS_IN_A_MINUTE = 42_000
+# replay runs at about 700 agent steps/s on one free core (Seaquest's last 3 games, 3,276 steps in 4.8 s): a whole file
+# takes a minute or more, so only the Breakout files, whose frames other tests load anyway, are replayed whole
+WHOLE_FILE_REPLAY = ("BreakoutNoFrameskip-v4.npz", "BreakoutNoFrameskip-v4_gail.npz")
 
 
 @functools.cache
@@ -267,16 +267,16 @@ def replay_shipped(name, e):
 @pytest.mark.parametrize("name", SHIPPED_ATARI)
 def test_every_shipped_atari_demo_file_replays_to_its_recorded_scores(name):
     """Each game of a shipped replay-form file regenerates its recorded score: the first and the last game here from
-    scratch, and, where the whole file replays within a minute, every game through load_demos (which replays the file,
-    or reads the frames a replay cached beside it)."""
+    scratch, and, for the Breakout files, every game through load_demos (which replays the file, or reads the frames a
+    replay cached beside it)."""
     env_id = name.split("_")[0].removesuffix(".npz")
     path = os.path.join(REPO, "demos", name)
     with np.load(path) as f:
-        ptr, num_steps, scores = f["episode_ptr"], len(f["actions"]), f["episode_return"]
+        ptr, scores = f["episode_ptr"], f["episode_return"]
     for e in (0, len(scores) - 1):
         frames, score = replay_shipped(name, e)
         assert score == scores[e] and len(frames) == ptr[e + 1] - ptr[e] + 1
-    if num_steps <= REPLAY_STEPS_IN_A_MINUTE:
+    if name in WHOLE_FILE_REPLAY:
         demos = ta.load_demos(path, env_id)
         assert sorted(d.true_return for d in demos) == sorted(scores.tolist())
 
@@ -421,7 +421,7 @@ def test_a_reward_model_that_fails_to_load_leaves_no_run_folder(tiny_atari_demos
 )
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
     (tmp_path / "notes.txt").write_text("not a demo file, just notes\n")
-    result = run_script("trex_atari.py", *args, "--run-name", "bad", cwd=tmp_path)
+    result = run_main("trex_atari.py", *args, "--run-name", "bad", cwd=tmp_path)
     assert result.returncode == 1
     lines = [line for line in result.stderr.splitlines() if line.strip() and not line.startswith(("A.L.E", "[Powered"))]
     assert lines[-1].startswith("error: ") and expected in lines[-1], result.stderr

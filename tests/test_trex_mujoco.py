@@ -9,7 +9,7 @@ import torch
 import torch.nn as nn
 
 import trex_mujoco as tm
-from conftest import REPO, run_script
+from conftest import REPO, run_main, run_script
 
 SHIPPED = {env: os.path.join(REPO, "demos", f"{env}.npz") for env in tm.STAGES}
 
@@ -278,7 +278,7 @@ def test_make_env_applies_the_env_options():
 
 
 def test_help_shows_the_defaults_of_the_chosen_env(tmp_path):
-    result = run_script("trex_mujoco.py", "--env", "Hopper-v5", "--help", cwd=tmp_path)
+    result = run_main("trex_mujoco.py", "--env", "Hopper-v5", "--help", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     help_text = " ".join(result.stdout.split())
     assert "Hopper-v5.npz" in help_text and "HalfCheetah-v5.npz" not in help_text
@@ -415,10 +415,18 @@ def test_bad_input_gives_one_clear_line(case, tmp_path):
         "negative_reward_steps": (["--reward-steps", "-5"], "--reward-steps must be >= 1, got -5"),
         "short_run": (["--total-timesteps", "100"], "needs --total-timesteps >= 2048"),
     }[case]
-    result = run_script("trex_mujoco.py", *args, "--run-name", "bad", cwd=tmp_path)
-    assert result.returncode != 0
+    result = run_main("trex_mujoco.py", *args, "--run-name", "bad", cwd=tmp_path)
+    assert result.returncode == 1
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_bad_input_on_the_command_line_is_one_line_and_exit_status_1(tmp_path):
+    result = run_script("trex_mujoco.py", "--demos", str(tmp_path / "nope.npz"), "--run-name", "bad", cwd=tmp_path)
+    assert result.returncode == 1 and result.stderr.strip().splitlines() == [
+        f"error: demo file '{tmp_path / 'nope.npz'}' not found; make one with: python gen_demos_ppo.py --env HalfCheetah-v5"
+    ]
     assert not (tmp_path / "runs").exists()
 
 
@@ -435,7 +443,7 @@ def test_stage_beyond_the_env_table_is_rejected():
 
 @pytest.mark.parametrize("option", ["--snippet-mode", "--rl-reward", "--ranking"])
 def test_unknown_choice_is_rejected_before_anything_is_written(option, tmp_path):
-    result = run_script("trex_mujoco.py", option, "bogus", "--run-name", "bad", cwd=tmp_path)
+    result = run_main("trex_mujoco.py", option, "bogus", "--run-name", "bad", cwd=tmp_path)
     assert result.returncode != 0 and option in result.stderr and "bogus" in result.stderr
     assert not (tmp_path / "runs").exists()
 
