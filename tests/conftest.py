@@ -14,10 +14,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def run_script(script, *args, cwd):
+def run_script(script, *args, cwd, env=None):
     """Run one of the repository's scripts as a user would; returns the CompletedProcess."""
     return subprocess.run(
-        [sys.executable, os.path.join(REPO, script), *args], cwd=cwd, capture_output=True, text=True, timeout=300
+        [sys.executable, os.path.join(REPO, script), *args], cwd=cwd, capture_output=True, text=True, timeout=300, env=env
     )
 
 
@@ -98,3 +98,49 @@ def tiny_atari_demos(tmp_path_factory):
     )
     assert result.returncode == 0, result.stderr
     return path
+
+
+# Tiny runs that an end-to-end test and a golden-file test (tests/test_unchanged_*.py) both read, and neither changes:
+# each runs once per session.
+def _run_once(tmp_path_factory, script, name, *args):
+    cwd = tmp_path_factory.mktemp(name)
+    result = run_script(script, *args, "--run-name", name, cwd=cwd, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert result.returncode == 0, result.stderr
+    return cwd / "runs" / name
+
+
+@pytest.fixture(scope="session")
+def tiny_trex_atari_run(tmp_path_factory, tiny_atari_demos):
+    """trex_atari.py on the tiny Breakout demos: 40 pairs, 40 reward steps, one PPO update of 2 envs x 128 steps, one
+    evaluation game; returns the run folder."""
+    args = ["--demos", str(tiny_atari_demos), "--num-envs", "2", "--eval-episodes", "1", "--total-timesteps", "256"]
+    args += ["--num-steps", "128", "--num-pairs", "40", "--num-val-pairs", "20", "--reward-steps", "40"]
+    return _run_once(tmp_path_factory, "trex_atari.py", "tiny", *args)
+
+
+@pytest.fixture(scope="session")
+def tiny_bco_atari_run(tmp_path_factory, tiny_atari_demos):
+    """bco.py on the tiny Breakout demos with one BCO(0.5) round; 2 BC steps keep the policy near uniform, so that it
+    presses FIRE and the evaluation game ends soon. Returns the run folder."""
+    args = ["--env", "BreakoutNoFrameskip-v4", "--demos", str(tiny_atari_demos), "--pre-steps", "600", "--idm-steps", "60"]
+    args += ["--bc-steps", "2", "--eval-episodes", "1", "--alpha", "0.5", "--iterations", "1"]
+    return _run_once(tmp_path_factory, "bco.py", "atari", *args)
+
+
+@pytest.fixture(scope="session")
+def tiny_gail_atari_run(tmp_path_factory, tiny_atari_demos):
+    """gail.py on 2 games of one checkpoint of the tiny demos' PPO (gen_demos_ppo.py --rollout-from), one PPO update of
+    2 envs x 128 steps; returns (the demo file, the run folder)."""
+    work = tmp_path_factory.mktemp("gail_demos")
+    checkpoint = tiny_atari_demos.parent / "runs" / "gen_demos__BreakoutNoFrameskip-v4__1" / "checkpoints" / "update_00003.pt"
+    made = run_script(
+        "gen_demos_ppo.py",
+        *("--env", "BreakoutNoFrameskip-v4", "--rollout-from", str(checkpoint), "--rollout-episodes", "2"),
+        *("--out", str(work / "gail.npz")),
+        cwd=work,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert made.returncode == 0, made.stderr
+    args = ["--env", "BreakoutNoFrameskip-v4", "--demos", str(work / "gail.npz"), "--total-timesteps", "256"]
+    args += ["--num-envs", "2", "--num-steps", "128", "--disc-warmup", "3", "--eval-episodes", "1"]
+    return work / "gail.npz", _run_once(tmp_path_factory, "gail.py", "atari", *args)

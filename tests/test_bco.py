@@ -42,33 +42,13 @@ def test_inverse_model_beats_chance_and_demo_actions_are_not_used(tmp_path):
     assert policy["agent"]["net.4.weight"].shape == (2 * 3, 256)  # mean and log-std of Hopper's 3 actions
 
 
-def test_tiny_atari_run_with_a_post_demonstration_round(tiny_atari_demos, tmp_path):
-    # 2 BC steps keep the policy near uniform, so that it presses FIRE and the evaluation game ends soon
-    results = _bco(
-        tmp_path,
-        "atari",
-        "--env",
-        "BreakoutNoFrameskip-v4",
-        "--demos",
-        str(tiny_atari_demos),
-        "--pre-steps",
-        "600",
-        "--idm-steps",
-        "60",
-        "--bc-steps",
-        "2",
-        "--eval-episodes",
-        "1",
-        "--alpha",
-        "0.5",
-        "--iterations",
-        "1",
-    )
+def test_tiny_atari_run_with_a_post_demonstration_round(tiny_bco_atari_run):
+    results = json.loads((tiny_bco_atari_run / "results.json").read_text())
     assert results["algo"] == "bco" and results["num_demos"] == 3 and len(results["inverse_model"]) == 2
     assert results["total_timesteps"] == 900 and "best_episode" in results["policy"]
     assert results["policy"]["episodes"] == 1 and len(results["policy"]["returns"]) == 1
     assert all("idm_demo_accuracy" in r and "idm_heldout_accuracy" in r for r in results["inverse_model"])
-    policy = torch.load(tmp_path / "runs" / "atari" / "policy.pt", weights_only=False)
+    policy = torch.load(tiny_bco_atari_run / "policy.pt", weights_only=False)
     assert set(policy) == {"env", "agent", "obs_rms", "idm"} and policy["obs_rms"] is None
 
 

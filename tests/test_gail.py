@@ -110,50 +110,16 @@ def test_tiny_mujoco_run(tmp_path):
     assert torch.load(tmp_path / "runs" / "tiny" / "checkpoint.pt", weights_only=False)["iteration"] == 6
 
 
-def test_tiny_atari_run_on_games_of_one_checkpoint(tiny_atari_demos, tmp_path):
-    checkpoint = tiny_atari_demos.parent / "runs" / "gen_demos__BreakoutNoFrameskip-v4__1" / "checkpoints" / "update_00003.pt"
-    made = run_script(
-        "gen_demos_ppo.py",
-        "--env",
-        "BreakoutNoFrameskip-v4",
-        "--rollout-from",
-        str(checkpoint),
-        "--rollout-episodes",
-        "2",
-        "--out",
-        str(tmp_path / "gail.npz"),
-        cwd=tmp_path,
-    )
-    assert made.returncode == 0, made.stderr
-    with np.load(tmp_path / "gail.npz") as f:
+def test_tiny_atari_run_on_games_of_one_checkpoint(tiny_gail_atari_run):
+    demos, run_dir = tiny_gail_atari_run
+    with np.load(demos) as f:
         assert f["episode_name"].tolist() == ["00003_g0", "00003_g1"] and set(f["episode_checkpoint"]) == {3}
-    result = run_script(
-        "gail.py",
-        "--env",
-        "BreakoutNoFrameskip-v4",
-        "--demos",
-        str(tmp_path / "gail.npz"),
-        "--total-timesteps",
-        "256",
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "128",
-        "--disc-warmup",
-        "3",
-        "--eval-episodes",
-        "1",
-        "--run-name",
-        "atari",
-        cwd=tmp_path,
-    )
-    assert result.returncode == 0, result.stderr
-    results = json.loads((tmp_path / "runs" / "atari" / "results.json").read_text())
+    results = json.loads((run_dir / "results.json").read_text())
     assert results["algo"] == "gail" and results["num_demos"] == 2 and "best_episode" in results["policy"]
     assert results["total_timesteps"] == 256 and results["stage"] is None
-    saved = torch.load(tmp_path / "runs" / "atari" / "policy.pt", weights_only=False)
+    saved = torch.load(run_dir / "policy.pt", weights_only=False)
     assert set(saved) == {"env", "agent", "obs_rms"} and saved["obs_rms"] is None  # Atari agents have no obs_rms
-    assert (tmp_path / "runs" / "atari" / "checkpoint.pt").exists()
+    assert (run_dir / "checkpoint.pt").exists()
 
 
 def test_env_dependent_defaults_are_filled_before_parsing():

@@ -507,31 +507,8 @@ def test_ale_vector_env_plays_the_same_game_as_our_stack_with_nearly_the_same_fr
     assert score > 0 and 0 < np.mean(differing) < 0.01
 
 
-def test_tiny_end_to_end_run(tiny_atari_demos, tmp_path):
-    result = run_script(
-        "trex_atari.py",
-        "--demos",
-        str(tiny_atari_demos),
-        "--num-pairs",
-        "40",
-        "--num-val-pairs",
-        "20",
-        "--reward-steps",
-        "40",
-        "--total-timesteps",
-        "256",
-        "--num-envs",
-        "2",
-        "--num-steps",
-        "128",
-        "--eval-episodes",
-        "1",
-        "--run-name",
-        "tiny",
-        cwd=tmp_path,
-    )
-    assert result.returncode == 0, result.stderr
-    run_dir = tmp_path / "runs" / "tiny"
+def test_tiny_end_to_end_run(tiny_atari_demos, tiny_trex_atari_run, tmp_path):
+    run_dir = tiny_trex_atari_run  # 40 reward steps, one PPO update of 2 envs x 128 steps, one evaluation game
     results = json.loads((run_dir / "results.json").read_text())
     assert results["algo"] == "trex" and results["env"] == ENV and results["num_demos"] == 3
     assert set(results) >= {"env", "algo", "seed", "policy", "total_timesteps", "wall_time_s", "command", "args"}

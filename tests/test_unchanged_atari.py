@@ -34,25 +34,22 @@ def collect_run(run_dir, name, out):
     tb_scalars(run_dir, name, out)
 
 
-def test_tiny_atari_runs_give_the_recorded_numbers(tiny_atari_demos, tmp_path, monkeypatch):
+def test_tiny_atari_runs_give_the_recorded_numbers(tiny_atari_demos, tiny_trex_atari_run, tmp_path, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     demos_path = str(tmp_path / "demos.npz")
     with open(tiny_atari_demos, "rb") as src, open(demos_path, "wb") as dst:
         dst.write(src.read())
     out = {}
     common = ["--demos", demos_path, "--num-envs", "2", "--eval-episodes", "1"]
-    tiny_ppo = ["--total-timesteps", "256", "--num-steps", "128"]
-    gt_args = [*common, *tiny_ppo, "--num-pairs", "40", "--num-val-pairs", "20", "--reward-steps", "40"]
-    gt = script_run("trex_atari.py", tmp_path, "gt", *gt_args)
-    # the demos as the script replayed them (its frames cache): it resizes frames with one OpenBLAS thread, which this
+    gt = str(tiny_trex_atari_run)  # 40 pairs and reward steps, PPO 256 steps (conftest.py), on tiny_atari_demos
+    collect_run(gt, "gt", out)
+    enduro = ["--enduro-mode", "--num-pairs", "20", "--num-val-pairs", "10", "--reward-steps", "20"]
+    enduro += ["--reward-batch-size", "2", "--reward-only", "--no-attention-maps"]
+    collect_run(script_run("trex_atari.py", tmp_path, "enduro", *common, *enduro), "enduro", out)
+    # the demos as the enduro run replayed them (its frames cache): it resizes frames with one OpenBLAS thread, which this
     # process, where numpy was loaded first, cannot promise (a few pixels round the other way with more threads)
     for d in ta.load_demos(demos_path, "BreakoutNoFrameskip-v4"):
         out[f"demos.{d.name}"] = [d.true_return, float(d.extrapolation)] + d.frames.sum((1, 2), dtype=np.int64).tolist()
-    collect_run(gt, "gt", out)
-    enduro = ["--enduro-mode", "--num-pairs", "20", "--num-val-pairs", "10", "--reward-steps", "20"]
-    enduro += ["--reward-batch-size", "2"]
-    enduro += ["--reward-only", "--no-attention-maps"]
-    collect_run(script_run("trex_atari.py", tmp_path, "enduro", *common, *enduro), "enduro", out)
     labels = tmp_path / "labels.csv"
     labels.write_text("A,B,label\n00001,00002,1\n00003,00002,1\n00001,00003,0\n")
     prefs = ["--preferences", str(labels), "--seed", "3", "--min-snippet-len", "10", "--max-snippet-len", "30"]

@@ -33,7 +33,7 @@ def demo_numbers(demo, info):
     return stats(obs) + stats(demo.now) + stats(demo.first) + stats(actions) + [info[k] for k in sorted(info)]
 
 
-def test_bco_outputs_are_unchanged(tiny_atari_demos, tmp_path, monkeypatch):
+def test_bco_outputs_are_unchanged(tiny_atari_demos, tiny_bco_atari_run, tmp_path, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     out = {}
     out["demos.hopper"] = demo_numbers(*bco.load_mujoco_demo(HOPPER, "Hopper-v5", 2))
@@ -42,7 +42,5 @@ def test_bco_outputs_are_unchanged(tiny_atari_demos, tmp_path, monkeypatch):
     mujoco = ["--env", "Hopper-v5", "--stage", "2", "--pre-steps", "2000", "--idm-steps", "1500", "--bc-steps", "300"]
     mujoco += ["--eval-episodes", "2", "--alpha", "0.5", "--iterations", "1", "--batch-size", "32"]
     collect_run(script_run("bco.py", tmp_path, "mujoco", *mujoco), "mujoco", out)
-    atari = ["--env", "BreakoutNoFrameskip-v4", "--demos", str(tiny_atari_demos), "--pre-steps", "600"]
-    atari += ["--idm-steps", "60", "--bc-steps", "2", "--eval-episodes", "1", "--alpha", "0.5", "--iterations", "1"]
-    collect_run(script_run("bco.py", tmp_path, "atari", *atari), "atari", out)
+    collect_run(str(tiny_bco_atari_run), "atari", out)  # one BCO(0.5) round on tiny_atari_demos (conftest.py)
     compare_golden(out, GOLDEN)

@@ -11,7 +11,7 @@ import os
 import torch
 
 import gail
-from conftest import REPO, run_script
+from conftest import REPO
 from golden_files import compare_golden, flat_numbers, script_run, stats, tb_scalars
 
 GOLDEN = os.path.join(REPO, "tests", "golden", "gail.json")
@@ -30,7 +30,7 @@ def collect_run(run_dir, name, out, seen_events):
     tb_scalars(run_dir, name, out, seen_events)
 
 
-def test_gail_outputs_are_unchanged(tiny_atari_demos, tmp_path, monkeypatch):
+def test_gail_outputs_are_unchanged(tiny_gail_atari_run, tmp_path, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     out, seen = {}, set()
     obs, actions, info = gail.load_mujoco_demos(HOPPER, "Hopper-v5", 1)
@@ -44,17 +44,8 @@ def test_gail_outputs_are_unchanged(tiny_atari_demos, tmp_path, monkeypatch):
     envs2 = ["--disc-steps", "3", "--seed", "2", "--num-envs", "2", "--num-minibatches", "8", "--disc-entropy-coef", "0.01"]
     collect_run(script_run("gail.py", tmp_path, "envs2", *tiny, *envs2, "--total-timesteps", "2048"), "envs2", out, seen)
 
-    checkpoint = tiny_atari_demos.parent / "runs" / "gen_demos__BreakoutNoFrameskip-v4__1" / "checkpoints" / "update_00003.pt"
-    made = run_script(
-        "gen_demos_ppo.py",
-        *("--env", "BreakoutNoFrameskip-v4", "--rollout-from", str(checkpoint), "--rollout-episodes", "2"),
-        *("--out", str(tmp_path / "gail.npz")),
-        cwd=tmp_path,
-    )
-    assert made.returncode == 0, made.stderr
-    obs, actions, info = gail.load_atari_demos(str(tmp_path / "gail.npz"), "BreakoutNoFrameskip-v4")
+    demos, run_dir = tiny_gail_atari_run  # 2 games of one checkpoint, one PPO update of 2 x 128 steps (conftest.py)
+    obs, actions, info = gail.load_atari_demos(str(demos), "BreakoutNoFrameskip-v4")
     out["demos.atari"] = stats(obs.reshape(len(obs), -1).sum(1)) + stats(actions) + [info[k] for k in sorted(info)]
-    atari = ["--env", "BreakoutNoFrameskip-v4", "--demos", str(tmp_path / "gail.npz"), "--total-timesteps", "256"]
-    atari += ["--num-envs", "2", "--num-steps", "128", "--disc-warmup", "3", "--eval-episodes", "1"]
-    collect_run(script_run("gail.py", tmp_path, "atari", *atari), "atari", out, seen)
+    collect_run(str(run_dir), "atari", out, seen)
     compare_golden(out, GOLDEN)
