@@ -2,6 +2,7 @@ import contextlib
 import importlib
 import io
 import os
+import shutil
 import subprocess
 import sys
 
@@ -144,3 +145,38 @@ def tiny_gail_atari_run(tmp_path_factory, tiny_atari_demos):
     args = ["--env", "BreakoutNoFrameskip-v4", "--demos", str(work / "gail.npz"), "--total-timesteps", "256"]
     args += ["--num-envs", "2", "--num-steps", "128", "--disc-warmup", "3", "--eval-episodes", "1"]
     return work / "gail.npz", _run_once(tmp_path_factory, "gail.py", "atari", *args)
+
+
+def _run_then_resume(tmp_path_factory, script, name, first, resumed):
+    """The run `script first` (its --run-name is name), a copy of its folder and of the demo files it wrote, then the
+    run `script resumed` (a --resume of it). Returns (work folder, the copy of the first run's folder, the resumed run's
+    folder, the resumed run's stdout)."""
+    work = tmp_path_factory.mktemp(name)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = run_script(script, *first, cwd=work, env=env)
+    assert result.returncode == 0, result.stderr
+    shutil.copytree(work / "runs" / name, work / "first")
+    for demo_file in work.glob("*.npz"):
+        shutil.copy(demo_file, work / f"first_{demo_file.name}")
+    result = run_script(script, *resumed, cwd=work, env=env)
+    assert result.returncode == 0, result.stderr
+    return work, work / "first", work / "runs" / name, result.stdout
+
+
+@pytest.fixture(scope="session")
+def tiny_gail_mujoco_runs(tmp_path_factory):
+    """gail.py on Hopper-v5 for 4 PPO iterations of 512 steps, then --resume to 6; returns _run_then_resume's tuple."""
+    tiny = ["--env", "Hopper-v5", "--num-steps", "512", "--disc-warmup", "10", "--eval-episodes", "2"]
+    first = [*tiny, "--total-timesteps", "2048", "--run-name", "mujoco"]
+    resumed = [*tiny, "--total-timesteps", "3072", "--resume", "--run-name", "mujoco"]
+    return _run_then_resume(tmp_path_factory, "gail.py", "mujoco", first, resumed)
+
+
+@pytest.fixture(scope="session")
+def tiny_gen_demos_mujoco_runs(tmp_path_factory):
+    """gen_demos_ppo.py on Hopper-v5 (256-step updates), demos at updates 1, 2, 4 into m.npz, then --resume to 6; returns
+    _run_then_resume's tuple (the first run's demo file is copied as first_m.npz)."""
+    tiny = ["--env", "Hopper-v5", "--num-steps", "256", "--num-minibatches", "4", "--min-demo-steps", "100"]
+    tiny += ["--checkpoint-every", "2", "--run-name", "m", "--out", "m.npz"]
+    first, resumed = [*tiny, "--num-checkpoints", "2"], [*tiny, "--num-checkpoints", "3", "--resume"]
+    return _run_then_resume(tmp_path_factory, "gen_demos_ppo.py", "m", first, resumed)

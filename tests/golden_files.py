@@ -35,14 +35,14 @@ def flat_numbers(value, prefix, out):
 
 
 def tb_scalars(run_dir, name, out, seen=None):
-    """Every TensorBoard scalar of a run folder but SPS, values then steps; event files in `seen` are skipped."""
+    """Every TensorBoard scalar of a run folder but SPS, values then steps; event files named in `seen` are skipped."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     for events in sorted(glob.glob(os.path.join(run_dir, "events.out.tfevents.*"))):
-        if seen is not None and events in seen:
+        if seen is not None and os.path.basename(events) in seen:
             continue
         if seen is not None:
-            seen.add(events)
+            seen.add(os.path.basename(events))
         acc = EventAccumulator(events)
         acc.Reload()
         for tag in acc.Tags()["scalars"]:

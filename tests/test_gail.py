@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import gail
-from conftest import REPO, run_main, run_script
+from conftest import REPO, run_main
 
 HALFCHEETAH = os.path.join(REPO, "demos", "HalfCheetah-v5.npz")
 
@@ -60,54 +60,20 @@ def test_discriminator_separates_demos_from_a_random_policy():
     assert (acc_e + acc_p) / 2 > 0.85 and min(acc_e, acc_p) > 0.75, (acc_e, acc_p)
 
 
-def test_tiny_mujoco_run(tmp_path):
-    result = run_script(
-        "gail.py",
-        "--env",
-        "Hopper-v5",
-        "--total-timesteps",
-        "2048",
-        "--num-steps",
-        "512",
-        "--disc-warmup",
-        "10",
-        "--eval-episodes",
-        "2",
-        "--run-name",
-        "tiny",
-        cwd=tmp_path,
-    )
-    assert result.returncode == 0, result.stderr
-    results = json.loads((tmp_path / "runs" / "tiny" / "results.json").read_text())
+def test_tiny_mujoco_run(tiny_gail_mujoco_runs):
+    _, first, resumed, resumed_stdout = tiny_gail_mujoco_runs  # 4 iterations of 512 steps, then --resume to 6
+    results = json.loads((first / "results.json").read_text())
     assert results["algo"] == "gail" and results["num_demos"] == 9 and results["total_timesteps"] == 2048
     assert set(results["policy"]) >= {"episodes", "mean_return", "std_return", "mean_distance", "std_distance"}
     assert results["policy"]["episodes"] == 2 and len(results["policy"]["distances"]) == 2
-    saved = torch.load(tmp_path / "runs" / "tiny" / "policy.pt", weights_only=False)
+    saved = torch.load(first / "policy.pt", weights_only=False)
     assert set(saved) == {"env", "agent", "obs_rms"} and saved["env"] == "Hopper-v5" and saved["obs_rms"] is not None
-    checkpoint = torch.load(tmp_path / "runs" / "tiny" / "checkpoint.pt", weights_only=False)
+    checkpoint = torch.load(first / "checkpoint.pt", weights_only=False)
     assert checkpoint["iteration"] == 4 and checkpoint["global_step"] == 2048
     # --resume continues from checkpoint.pt: 2 more iterations of 512 steps to 3072
-    resumed = run_script(
-        "gail.py",
-        "--env",
-        "Hopper-v5",
-        "--total-timesteps",
-        "3072",
-        "--num-steps",
-        "512",
-        "--disc-warmup",
-        "10",
-        "--eval-episodes",
-        "1",
-        "--run-name",
-        "tiny",
-        "--resume",
-        cwd=tmp_path,
-    )
-    assert resumed.returncode == 0, resumed.stderr
-    assert "resumed at iteration 5 (step 2,048)" in resumed.stdout
-    assert json.loads((tmp_path / "runs" / "tiny" / "results.json").read_text())["total_timesteps"] == 3072
-    assert torch.load(tmp_path / "runs" / "tiny" / "checkpoint.pt", weights_only=False)["iteration"] == 6
+    assert "resumed at iteration 5 (step 2,048)" in resumed_stdout
+    assert json.loads((resumed / "results.json").read_text())["total_timesteps"] == 3072
+    assert torch.load(resumed / "checkpoint.pt", weights_only=False)["iteration"] == 6
 
 
 def test_tiny_atari_run_on_games_of_one_checkpoint(tiny_gail_atari_run):

@@ -170,21 +170,17 @@ def test_unknown_env_is_one_line_error(tmp_path):
     assert not (tmp_path / "demos").exists() and not (tmp_path / "runs").exists()
 
 
-def test_resume_continues_from_the_last_checkpoint(tmp_path):
-    common = [*TINY_PPO, "--checkpoint-every", "2", "--run-name", "g", "--out", str(tmp_path / "d.npz")]
-    first = run_script("gen_demos_ppo.py", *common, "--num-checkpoints", "2", cwd=tmp_path)
-    assert first.returncode == 0, first.stderr
-    assert (tmp_path / "runs" / "g" / "checkpoint.pt").exists()
-    with np.load(tmp_path / "d.npz") as f:
+def test_resume_continues_from_the_last_checkpoint(tiny_gen_demos_mujoco_runs, tmp_path):
+    work, first, _, resumed_stdout = tiny_gen_demos_mujoco_runs  # demos at updates 1, 2, 4, then --resume to 6
+    assert (first / "checkpoint.pt").exists()
+    with np.load(work / "first_m.npz") as f:
         first_obs, first_ptr = f["obs"], f["traj_ptr"]
-    resumed = run_script("gen_demos_ppo.py", *common, "--num-checkpoints", "3", "--resume", cwd=tmp_path)
-    assert resumed.returncode == 0, resumed.stderr
-    assert "resumed at update 5 with 3 demos" in resumed.stdout  # updates 1, 2, 4
-    with np.load(tmp_path / "d.npz") as f:
+    assert "resumed at update 5 with 3 demos" in resumed_stdout  # updates 1, 2, 4
+    with np.load(work / "m.npz") as f:
         assert f["traj_checkpoint"].tolist() == [1, 2, 4, 6]
         np.testing.assert_array_equal(f["obs"][: first_ptr[-1]], first_obs)
-    missing = run_script("gen_demos_ppo.py", *TINY_PPO, "--run-name", "nope", "--resume", cwd=tmp_path)
-    assert missing.returncode != 0 and "no checkpoint runs/nope/checkpoint.pt" in missing.stderr
+    missing = run_main("gen_demos_ppo.py", *TINY_PPO, "--run-name", "nope", "--resume", cwd=tmp_path)
+    assert missing.returncode == 1 and "no checkpoint runs/nope/checkpoint.pt" in missing.stderr
 
 
 def test_atari_resume_state_is_saved_between_demo_updates(tmp_path, monkeypatch):

@@ -30,17 +30,16 @@ def collect_run(run_dir, name, out, seen_events):
     tb_scalars(run_dir, name, out, seen_events)
 
 
-def test_gail_outputs_are_unchanged(tiny_gail_atari_run, tmp_path, monkeypatch):
+def test_gail_outputs_are_unchanged(tiny_gail_mujoco_runs, tiny_gail_atari_run, tmp_path, monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     out, seen = {}, set()
     obs, actions, info = gail.load_mujoco_demos(HOPPER, "Hopper-v5", 1)
     out["demos.hopper"] = stats(obs) + stats(actions) + [info[k] for k in sorted(info)]
 
+    _, first, resumed, _ = tiny_gail_mujoco_runs  # 2048 steps, then --resume to 3072 (conftest.py)
+    collect_run(str(first), "mujoco", out, seen)
+    collect_run(str(resumed), "resumed", out, seen)
     tiny = ["--env", "Hopper-v5", "--num-steps", "512", "--disc-warmup", "10", "--eval-episodes", "2"]
-    run_dir = script_run("gail.py", tmp_path, "mujoco", *tiny, "--total-timesteps", "2048")
-    collect_run(run_dir, "mujoco", out, seen)
-    script_run("gail.py", tmp_path, "mujoco", *tiny, "--total-timesteps", "3072", "--resume")
-    collect_run(run_dir, "resumed", out, seen)
     envs2 = ["--disc-steps", "3", "--seed", "2", "--num-envs", "2", "--num-minibatches", "8", "--disc-entropy-coef", "0.01"]
     collect_run(script_run("gail.py", tmp_path, "envs2", *tiny, *envs2, "--total-timesteps", "2048"), "envs2", out, seen)
 

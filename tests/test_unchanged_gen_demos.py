@@ -22,8 +22,6 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from conftest import REPO
 
 GOLDEN = os.path.join(REPO, "tests", "golden", "gen_demos.json")
-MUJOCO = ["--env", "Hopper-v5", "--num-steps", "256", "--num-minibatches", "4", "--min-demo-steps", "100"]
-MUJOCO += ["--checkpoint-every", "2", "--run-name", "m", "--out", "m.npz"]
 ATARI = ["--env", "BreakoutNoFrameskip-v4", "--demo-updates", "1", "2", "--extrapolation-episodes", "2"]
 ATARI += ["--num-envs", "2", "--num-steps", "32", "--save-every", "1", "--run-name", "a", "--out", "a.npz"]
 
@@ -106,15 +104,14 @@ def agc_dataset(root, frames=10):
 
 
 @pytest.fixture(scope="module")
-def outputs(tmp_path_factory):
+def outputs(tmp_path_factory, tiny_gen_demos_mujoco_runs):
     work = str(tmp_path_factory.mktemp("unchanged_gen_demos"))
     values, hashes = {}, {}
-    run(work, *MUJOCO, "--num-checkpoints", "2")  # updates 1, 2, 4
-    collect_npz(os.path.join(work, "m.npz"), "mujoco", values, hashes)
-    collect_run(os.path.join(work, "runs", "m"), "mujoco", values, hashes)
-    run(work, *MUJOCO, "--num-checkpoints", "3", "--resume")  # updates 5, 6
-    collect_npz(os.path.join(work, "m.npz"), "mujoco_resumed", values, hashes)
-    collect_run(os.path.join(work, "runs", "m"), "mujoco_resumed", values, hashes)
+    mujoco_work, first, resumed, _ = tiny_gen_demos_mujoco_runs  # updates 1, 2, 4, then --resume to 5, 6 (conftest.py)
+    collect_npz(os.path.join(mujoco_work, "first_m.npz"), "mujoco", values, hashes)
+    collect_run(str(first), "mujoco", values, hashes)
+    collect_npz(os.path.join(mujoco_work, "m.npz"), "mujoco_resumed", values, hashes)
+    collect_run(str(resumed), "mujoco_resumed", values, hashes)
     run(work, *ATARI, "--extrapolation-updates", "3")
     collect_npz(os.path.join(work, "a.npz"), "atari", values, hashes)
     shutil.copytree(os.path.join(work, "runs", "a"), os.path.join(work, "a_first"))
