@@ -608,8 +608,8 @@ def test_resume_continues_ppo_from_its_checkpoint(tiny_atari_demos, tmp_path):
     assert "resumed PPO at update 3" in resumed.stdout and "loaded reward net from runs/r/reward_model.pt" in resumed.stdout
     assert json.loads((tmp_path / "runs" / "r" / "results.json").read_text())["total_timesteps"] == 384
     assert (tmp_path / "runs" / "r" / "reward_model.pt").read_bytes() == model  # reward learning not repeated
-    again = run_script("trex_atari.py", *common, "--total-timesteps", "256", cwd=tmp_path)
-    assert again.returncode != 0 and "already holds a run" in again.stderr
+    again = run_main("trex_atari.py", *common, "--total-timesteps", "256", cwd=tmp_path)
+    assert again.returncode == 1 and "already holds a run" in again.stderr
 
 
 def test_reward_learning_killed_midway_resumes_to_the_same_net(tiny_atari_demos, tmp_path, monkeypatch):

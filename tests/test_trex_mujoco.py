@@ -524,8 +524,8 @@ def test_resume_continues_a_killed_run(tmp_path, tiny_demo_file):
     assert first.returncode == 0, first.stderr
     run_dir = tmp_path / "runs" / "r"
     (run_dir / "results.json").unlink()  # as if killed after its last checkpoint
-    again = run_script("trex_mujoco.py", *base, *tiny_run(), cwd=tmp_path)
-    assert again.returncode != 0 and "--resume" in again.stderr
+    again = run_main("trex_mujoco.py", *base, *tiny_run(), cwd=tmp_path)
+    assert again.returncode == 1 and "--resume" in again.stderr
     resumed = run_script("trex_mujoco.py", *base, *tiny_run(3072), "--resume", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert "resumed PPO at iteration 3" in resumed.stdout and "loaded reward ensemble" in resumed.stdout
