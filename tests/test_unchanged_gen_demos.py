@@ -3,9 +3,8 @@ code before a refactor: the arrays of every demo file it writes (MuJoCo, MuJoCo 
 --rollout-from, --agc-dir), their meta (without the command line), the PPO losses and other TensorBoard scalars
 (not SPS), and the weights of the saved policies.
 
-GOLDEN_RECORD=1 writes the golden file instead of comparing. GOLDEN_EXACT=1 compares exactly, and also the sha256 of
-every array (byte-identical demo files); otherwise floats are compared with rtol 1e-5, atol 1e-6 (other CPUs round
-differently)."""
+GOLDEN_RECORD writes the golden file instead of comparing. GOLDEN_EXACT=1 compares exactly, and also the sha256 of
+every array (byte-identical demo files); otherwise as tests/golden_files.py's check_golden."""
 
 import hashlib
 import json
@@ -20,6 +19,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from conftest import REPO
+from golden_files import check_golden, golden_path, record_golden
 
 GOLDEN = os.path.join(REPO, "tests", "golden", "gen_demos.json")
 ATARI = ["--env", "BreakoutNoFrameskip-v4", "--demo-updates", "1", "2", "--extrapolation-episodes", "2"]
@@ -130,28 +130,14 @@ def outputs(tmp_path_factory, tiny_gen_demos_mujoco_runs):
 
 def test_outputs_match_the_golden_file(outputs):
     values, hashes = outputs
-    if os.environ.get("GOLDEN_RECORD") == "1":
-        os.makedirs(os.path.dirname(GOLDEN), exist_ok=True)
-        with open(GOLDEN + ".tmp", "w") as f:
-            json.dump({"values": values, "sha256": hashes}, f, indent=0, sort_keys=True)
-        os.replace(GOLDEN + ".tmp", GOLDEN)
-        pytest.skip(f"recorded {GOLDEN}")
-    with open(GOLDEN) as f:
+    if record_golden({"values": values, "sha256": hashes}, GOLDEN):
+        pytest.skip(f"recorded the golden runs of {GOLDEN}")
+    with open(golden_path(GOLDEN)) as f:
         golden = json.load(f)
     assert sorted(values) == sorted(golden["values"])
-    exact = os.environ.get("GOLDEN_EXACT") == "1"
-    differing = []
-    for name, expected in golden["values"].items():
-        got = values[name]
-        if isinstance(expected, str) or (expected and isinstance(expected[0], str)):
-            same = got == expected
-        elif len(got) != len(expected):
-            same = False
-        elif exact:
-            same = np.array_equal(got, expected, equal_nan=True)
-        else:
-            same = np.allclose(got, expected, rtol=1e-5, atol=1e-6, equal_nan=True)
-        differing += [] if same else [name]
-    if exact:
-        differing += [f"sha256 {name}" for name in golden["sha256"] if hashes.get(name) != golden["sha256"][name]]
-    assert not differing, differing
+    texts = [k for k, v in golden["values"].items() if isinstance(v, str) or (v and isinstance(v[0], str))]
+    assert [k for k in texts if values[k] != golden["values"][k]] == []
+    numbers = {k: v for k, v in golden["values"].items() if k not in texts}
+    check_golden({k: values[k] for k in numbers}, GOLDEN, numbers)
+    if os.environ.get("GOLDEN_EXACT") == "1":
+        assert [name for name in golden["sha256"] if hashes.get(name) != golden["sha256"][name]] == []
