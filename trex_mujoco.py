@@ -111,6 +111,8 @@ class Args:
     """value loss weight"""
     max_grad_norm: float = 0.5
     """gradient clipping"""
+    bootstrap_truncated: bool = False
+    """bootstrap the value at time-limit truncation (Baselines, used by the authors, treats it as termination)"""
 
     eval_episodes: int = 5
     """stochastic rollouts of the final policy (paper: 5 per run)"""
@@ -463,6 +465,15 @@ def scale_rewards(rewards, dones, return_rms, discounted_return, gamma):
     return scaled
 
 
+def truncation_bootstrap(agent, obs_rms, final_obs, truncated):
+    """V(s_T) of each env whose episode the time limit cut (0 elsewhere): the value that --bootstrap-truncated adds."""
+    values = np.zeros(len(final_obs))
+    for i in np.flatnonzero(truncated):
+        with torch.inference_mode():
+            values[i] = agent.get_value(torch.as_tensor(obs_rms.normalize(final_obs[i][None]), dtype=torch.float32)).item()
+    return values
+
+
 def log_episodes(writer, episode_sums, true_rewards, learned, final_x, dones, last_step):
     """Adds each step's true and learned reward to episode_sums (3, N: true return, learned return, length) and logs each
     episode that ends, at the step where it ends; returns (true return, learned return, distance) of those episodes."""
@@ -508,6 +519,7 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
     reached_obs = np.zeros((args.num_steps, args.num_envs, obs_dim), np.float32)  # T-REX: r_hat(s_{t+1}) after the rollout
     raw_actions = np.zeros((args.num_steps, args.num_envs, act_dim), np.float32)  # T-REX: for the control penalty
     true_rewards, final_x = np.zeros((args.num_steps, args.num_envs)), np.zeros((args.num_steps, args.num_envs))  # log:
+    truncation_values = np.zeros((args.num_steps, args.num_envs))  # Baselines: --bootstrap-truncated
 
     raw_obs, _ = envs.reset(seed=args.seed + first_iteration)  # resume: a resumed run starts fresh episodes
     if first_iteration == 1:
@@ -542,6 +554,8 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
             for i in np.flatnonzero(done):  # T-REX
                 reached_obs[step, i] = infos["final_obs"][i]
                 final_x[step, i] = infos["final_info"]["x_position"][i]  # log:
+            if args.bootstrap_truncated:  # Baselines: off, as in Baselines
+                truncation_values[step] = truncation_bootstrap(agent, obs_rms, reached_obs[step], truncations & ~terminations)
             obs_rms.update(raw_obs)  # Baselines
             next_obs = torch.as_tensor(obs_rms.normalize(raw_obs), dtype=torch.float32)  # Baselines
             next_done = torch.as_tensor(done, dtype=torch.float32)  # Baselines: next_obs is normalised above
@@ -549,10 +563,11 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
         learned = learned_reward(reached_obs, raw_actions)  # T-REX: the learned reward of the whole rollout in one pass
         step_dones = torch.cat([dones[1:], next_done[None]]).bool().numpy()  # Baselines: the return scaling restarts
         scaled = scale_rewards(learned, step_dones, return_rms, discounted_return, args.gamma)  # Baselines: VecNormalize
-        rewards[:] = torch.as_tensor(scaled, dtype=torch.float32)  # T-REX
+        rewards[:] = torch.as_tensor(scaled + args.gamma * truncation_values, dtype=torch.float32)  # T-REX
         finished = log_episodes(writer, episode_sums, true_rewards, learned, final_x, step_dones, global_step)  # log:
+        truncation_values[:] = 0.0  # Baselines
 
-        # bootstrap value if not done
+        # bootstrap value if not done; truncation counts as termination unless --bootstrap-truncated (as in Baselines)
         with torch.no_grad():
             next_value = agent.get_value(next_obs).reshape(1, -1)
             advantages = torch.zeros_like(rewards)
