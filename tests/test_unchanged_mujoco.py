@@ -2,7 +2,7 @@
 losses and episode returns, the policy, and every number of results.json, on tiny fixed-seed runs over the shipped
 demos. A refactor must leave them unchanged; a change of behaviour re-records them in its own commit
 (`GOLDEN_RECORD=1 python -m pytest tests/test_unchanged_mujoco.py`). `GOLDEN_EXACT=1` compares bit for bit (the
-same machine); by default float noise of another CPU is allowed."""
+same machine); otherwise as tests/golden_files.py's check_golden."""
 
 import hashlib
 import json
@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from conftest import REPO
+from golden_files import check_golden, golden_path, record_golden
 
 GOLDEN = os.path.join(REPO, "tests", "golden", "mujoco.json")
 TINY = "--reward-steps 200 --reward-batch-size 16 --num-pairs 300 --num-val-pairs 100 --ensemble-size 2 --num-steps 1024 "
@@ -94,18 +95,10 @@ def outputs(workdir):
 
 def test_tiny_runs_give_the_recorded_numbers(tmp_path):
     numbers, hashes = outputs(str(tmp_path))
-    if os.environ.get("GOLDEN_RECORD"):
-        os.makedirs(os.path.dirname(GOLDEN), exist_ok=True)
-        with open(GOLDEN + ".tmp", "w") as f:
-            json.dump({"numbers": numbers, "sha256": hashes}, f, indent=0, sort_keys=True)
-        os.replace(GOLDEN + ".tmp", GOLDEN)
-        pytest.skip("recorded " + GOLDEN)
-    golden = json.load(open(GOLDEN))
-    assert sorted(numbers) == sorted(golden["numbers"])
-    for key, expected in golden["numbers"].items():
-        if os.environ.get("GOLDEN_EXACT"):
-            assert numbers[key] == expected, key
-        else:
-            np.testing.assert_allclose(numbers[key], expected, rtol=1e-5, atol=1e-6, err_msg=key)
+    if record_golden({"numbers": numbers, "sha256": hashes}, GOLDEN):
+        pytest.skip("recorded the golden runs of " + GOLDEN)
+    with open(golden_path(GOLDEN)) as f:
+        golden = json.load(f)
+    check_golden(numbers, GOLDEN, golden["numbers"])
     if os.environ.get("GOLDEN_EXACT"):
         assert hashes == golden["sha256"]
