@@ -79,6 +79,13 @@ def golden_path(path):
     return own if os.path.exists(own) else path
 
 
+def load_golden(path):
+    """The golden file of path (golden_path), and whether it was recorded on this kind of CPU."""
+    own = golden_path(path)
+    with open(own) as f:
+        return json.load(f), own != path
+
+
 def record_golden(data, path):
     """GOLDEN_RECORD=1 writes path, GOLDEN_RECORD=cpu the file of this CPU (golden_path); True if it wrote one."""
     mode = os.environ.get("GOLDEN_RECORD")
@@ -102,15 +109,15 @@ def differing(out, golden, rtol, atol):
     ]  # fmt: skip
 
 
-def check_golden(out, path, golden):
-    """out against golden, read from golden_path(path). Recorded on this kind of CPU: rtol 1e-5, atol 1e-6, or exact
+def check_golden(out, golden, same_cpu):
+    """out against golden (load_golden). Recorded on this kind of CPU (same_cpu): rtol 1e-5, atol 1e-6, or exact
     with GOLDEN_EXACT=1. Recorded on another kind: conv and matmul kernels round differently, and PPO and Adam amplify
     it to trained weights that differ by up to a few percent (measured on two kinds of AVX-512 CPU), so where the close
     comparison fails the numbers must still agree to rtol 5e-2, atol 5e-2; a changed algorithm moves them far more."""
     assert sorted(out) == sorted(golden), set(out) ^ set(golden)
     exact = os.environ.get("GOLDEN_EXACT")
     close = differing(out, golden, None, None) if exact else differing(out, golden, 1e-5, 1e-6)
-    if exact or golden_path(path) != path:
+    if exact or same_cpu:
         assert not close, close
     loose = differing(out, golden, 5e-2, 5e-2)
     assert not loose, f"{loose} differ beyond the tolerance between CPUs (this one: {cpu()}; GOLDEN_RECORD=cpu records it)"
@@ -120,5 +127,4 @@ def compare_golden(out, path):
     """out against the golden file of path (GOLDEN_RECORD writes it instead; see record_golden and check_golden)."""
     if record_golden(out, path):
         pytest.skip("recorded the golden runs of " + path)
-    with open(golden_path(path)) as f:
-        check_golden(out, path, json.load(f))
+    check_golden(out, *load_golden(path))

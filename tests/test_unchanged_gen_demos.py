@@ -7,7 +7,6 @@ GOLDEN_RECORD writes the golden file instead of comparing. GOLDEN_EXACT=1 compar
 every array (byte-identical demo files); otherwise as tests/golden_files.py's check_golden."""
 
 import hashlib
-import json
 import os
 import shutil
 import subprocess
@@ -19,7 +18,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from conftest import REPO
-from golden_files import check_golden, golden_path, record_golden
+from golden_files import check_golden, load_golden, record_golden
 
 GOLDEN = os.path.join(REPO, "tests", "golden", "gen_demos.json")
 ATARI = ["--env", "BreakoutNoFrameskip-v4", "--demo-updates", "1", "2", "--extrapolation-episodes", "2"]
@@ -132,12 +131,11 @@ def test_outputs_match_the_golden_file(outputs):
     values, hashes = outputs
     if record_golden({"values": values, "sha256": hashes}, GOLDEN):
         pytest.skip(f"recorded the golden runs of {GOLDEN}")
-    with open(golden_path(GOLDEN)) as f:
-        golden = json.load(f)
+    golden, same_cpu = load_golden(GOLDEN)
     assert sorted(values) == sorted(golden["values"])
     texts = [k for k, v in golden["values"].items() if isinstance(v, str) or (v and isinstance(v[0], str))]
     assert [k for k in texts if values[k] != golden["values"][k]] == []
     numbers = {k: v for k, v in golden["values"].items() if k not in texts}
-    check_golden({k: values[k] for k in numbers}, GOLDEN, numbers)
+    check_golden({k: values[k] for k in numbers}, numbers, same_cpu)
     if os.environ.get("GOLDEN_EXACT") == "1":
         assert [name for name in golden["sha256"] if hashes.get(name) != golden["sha256"][name]] == []

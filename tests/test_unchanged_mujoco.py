@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from conftest import REPO
-from golden_files import check_golden, golden_path, record_golden
+from golden_files import check_golden, load_golden, record_golden
 
 GOLDEN = os.path.join(REPO, "tests", "golden", "mujoco.json")
 TINY = "--reward-steps 200 --reward-batch-size 16 --num-pairs 300 --num-val-pairs 100 --ensemble-size 2 --num-steps 1024 "
@@ -97,8 +97,7 @@ def test_tiny_runs_give_the_recorded_numbers(tmp_path):
     numbers, hashes = outputs(str(tmp_path))
     if record_golden({"numbers": numbers, "sha256": hashes}, GOLDEN):
         pytest.skip("recorded the golden runs of " + GOLDEN)
-    with open(golden_path(GOLDEN)) as f:
-        golden = json.load(f)
-    check_golden(numbers, GOLDEN, golden["numbers"])
+    golden, same_cpu = load_golden(GOLDEN)
+    check_golden(numbers, golden["numbers"], same_cpu)
     if os.environ.get("GOLDEN_EXACT"):
         assert hashes == golden["sha256"]
