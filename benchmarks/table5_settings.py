@@ -6,11 +6,15 @@ files: per cell the mean forward distance over its runs (5 rollouts each), its r
 
 import json
 import os
+import sys
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 import tyro
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs"))
+from collect_results import require_one_config, run_config  # noqa: E402
 
 RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "results")
 D = "table5_diagnosis/"
@@ -75,10 +79,11 @@ def main():
     for setting, cells in SETTINGS.items():
         row = {"setting": setting, "cells": {}}
         for cell, runs in cells.items():
-            results = [load(run) for run in runs]
+            results, configs = [load(run) for run in runs], {}
+            for run, r in zip(runs, results):
+                require_one_config(configs, cell, run, run_config(r), f"{setting}, {cell}", "fix SETTINGS", False)
             distances = [r["policy"]["mean_distance"] for r in results]
             best = results[0]["demos"]["best_distance"]
-            assert all(abs(r["demos"]["best_distance"] - best) < 1e-9 for r in results), f"{setting} {cell}: mixed demos"
             row["cells"][cell] = {"runs": runs, "seeds": [r["seed"] for r in results], "distances": distances,
                                   "best_demo_distance": best, "ratio": float(np.mean(distances) / best)}  # fmt: skip
         rows.append(row)

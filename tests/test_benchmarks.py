@@ -498,3 +498,14 @@ def test_cleanrl_diff_flags_an_added_line_without_a_marker_and_accepts_marked_bl
     added, removed, unmarked = cleanrl_diff.compare(block_ours, block_theirs)
     # local names for CleanRL's run-time sizes and a CPU-only .to(device) are no differences; u = 3 is the one unmarked
     assert (added, removed, unmarked) == (7, 0, ["u = 3"])  # the marker comment counts as an added line
+
+
+# ---- benchmarks/table5_settings.py ----
+def test_table5_settings_gives_every_cell_two_or_more_runs_from_the_committed_results(tmp_path):
+    result = run_script("benchmarks/table5_settings.py", "--out", str(tmp_path / "settings.json"), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    rows = {row["setting"]: row["cells"] for row in json.load(open(tmp_path / "settings.json"))["rows"]}
+    assert all(len(cell["runs"]) >= 2 for cells in rows.values() for cell in cells.values())
+    default = rows["the default: L2 0.01, the authors' RL reward"]  # the README's Table 5 row, as ratios to the best demo
+    assert [round(default[c]["ratio"], 2) for c in ("HalfCheetah s1", "HalfCheetah s2", "HalfCheetah s3")] == [1.8, 0.86, 0.11]
+    assert "| the default: L2 0.01, the authors' RL reward | 1.80× (44.79, 38.67, 35.79) |" in result.stdout
