@@ -13,10 +13,11 @@ from typing import Optional
 import numpy as np
 import tyro
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs"))
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(REPO, "docs"))
 from collect_results import require_one_config, run_config  # noqa: E402
 
-RESULTS = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "results")
+RESULTS = os.path.join(REPO, "docs", "results")
 D = "table5_diagnosis/"
 S1 = "HalfCheetah-v5__trex__s1__"
 HOP = "Hopper-v5__trex__s1__"

@@ -509,3 +509,14 @@ def test_table5_settings_gives_every_cell_two_or_more_runs_from_the_committed_re
     default = rows["the default: L2 0.01, the authors' RL reward"]  # the README's Table 5 row, as ratios to the best demo
     assert [round(default[c]["ratio"], 2) for c in ("HalfCheetah s1", "HalfCheetah s2", "HalfCheetah s3")] == [1.8, 0.86, 0.11]
     assert "| the default: L2 0.01, the authors' RL reward | 1.80× (44.79, 38.67, 35.79) |" in result.stdout
+
+
+def test_table5_settings_refuses_a_cell_whose_runs_differ_in_an_option(monkeypatch):
+    spec = importlib.util.spec_from_file_location("settings", os.path.join(REPO, "benchmarks", "table5_settings.py"))
+    settings = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(settings)
+    mixed = ["table5_diagnosis/hc_s2_default_authors_seed1", "table5_diagnosis/hc_s2_default_ctrl0.03_seed2"]
+    monkeypatch.setattr(settings, "SETTINGS", {"mixed": {"HalfCheetah s2": mixed}})
+    monkeypatch.setattr(sys, "argv", ["table5_settings.py"])
+    with pytest.raises(SystemExit, match="differ in --ctrl-cost"):
+        settings.main()
