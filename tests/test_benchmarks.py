@@ -520,3 +520,28 @@ def test_table5_settings_refuses_a_cell_whose_runs_differ_in_an_option(monkeypat
     monkeypatch.setattr(sys, "argv", ["table5_settings.py"])
     with pytest.raises(SystemExit, match="differ in --ctrl-cost"):
         settings.main()
+
+
+def test_demo_gait_finds_a_flipped_stage_best_demo_and_fails_the_rule(tmp_path):
+    import numpy as np
+
+    src = os.path.join(REPO, "demos", "Hopper-v5.npz")
+    result = run_script("benchmarks/demo_gait.py", "--env", "Hopper-v5", "--out", str(tmp_path / "ok.json"), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    ok = json.loads((tmp_path / "ok.json").read_text())
+    assert ok["rule"]["passes"] and [s["size"] for s in ok["stages"]] == [9, 12, 18]
+    assert len(ok["trajectories"]) == 41 and all(r["cos_tilt"] >= 0.5 for r in ok["trajectories"])
+    with np.load(src) as f:
+        arrays = {k: f[k] for k in f.files}
+    best1 = np.argsort(arrays["traj_return"])[8]  # the best demo of stage 1 (the worst 9) ...
+    start, end = arrays["traj_ptr"][best1], arrays["traj_ptr"][best1 + 1]
+    arrays["obs"][start:end, 1] = np.pi  # ... now on its back all along
+    np.savez(tmp_path / "flipped.npz", **arrays)
+    result = run_script(
+        "benchmarks/demo_gait.py", "--env", "Hopper-v5", "--demos", "flipped.npz", "--out", "flipped.json", cwd=tmp_path
+    )
+    assert result.returncode == 0, result.stderr
+    flipped = json.loads((tmp_path / "flipped.json").read_text())
+    assert flipped["stages"][0]["cos_tilt"] == -1.0 and not flipped["stages"][0]["upright"]
+    assert not flipped["rule"]["best_demo_of_every_stage_upright"] and not flipped["rule"]["passes"]
+    assert flipped["rule"]["upright_share"] == 40 / 41 and flipped["demos_sha256"] != ok["demos_sha256"]
