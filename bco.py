@@ -36,12 +36,15 @@ import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 import tyro  # noqa: E402
 from gymnasium.wrappers import FrameStackObservation  # noqa: E402
+from PIL import Image  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
 gym.register_envs(ale_py)
 
 EVAL_SEED_OFFSET = 17  # evaluation env seeds: seed * 1000 + EVAL_SEED_OFFSET + episode, apart from training seeds
 HERE = os.path.dirname(os.path.abspath(__file__))
+if sys.platform.startswith("linux"):  # video: MuJoCo's GL backend (its docs: MUJOCO_GL); EGL renders without a display
+    os.environ.setdefault("MUJOCO_GL", "egl")
 STAGES = {"HalfCheetah-v5": (9, 12, 24), "Hopper-v5": (9, 12, 18), "Ant-v5": (12, 40)}
 # the same env options as gen_demos_ppo.py and trex_mujoco.py (Ant-v5 without contact forces, 27-d)
 ENV_KWARGS = {"Ant-v5": {"include_cfrc_ext_in_observation": False}}
@@ -79,22 +82,27 @@ class Args:
     """folder under runs/; None: <env>__bco__<seed>__<unix time>"""
     cuda: bool = True
     """Atari: use the GPU when there is one"""
+    capture_video: bool = False
+    """save the first evaluation episode as an animated WebP in videos/<run_name>/"""
 
 
 # ---- Env makers (the T-REX scripts' stacks) ----
-def make_mujoco_env(env_id):
+def make_mujoco_env(env_id, render_mode=None):
+    # video: the model's camera "track" follows the body from the side (Gymnasium's default camera stays where it starts)
+    video = {"render_mode": render_mode, "camera_name": "track"} if render_mode else {}
+
     def thunk():
-        return gym.make(env_id, **ENV_KWARGS.get(env_id, {}))
+        return gym.make(env_id, **video, **ENV_KWARGS.get(env_id, {}))
 
     return thunk
 
 
-def make_atari_env(env_id):
+def make_atari_env(env_id, render_mode=None):
     """Baselines' Atari stack, as the authors' code used it, without episodic life (BCO plays and is evaluated on
     full games): NoopReset(30) -> MaxAndSkip(4) -> FireReset -> gray 84x84 -> stack of 4 (oldest first)."""
 
     def thunk():
-        env = MaxAndSkip(NoopReset(gym.make(env_id)))
+        env = MaxAndSkip(NoopReset(gym.make(env_id, render_mode=render_mode)))
         if "FIRE" in env.unwrapped.get_action_meanings():
             env = FireReset(env)
         return FrameStackObservation(WarpFrame(env), 4)
@@ -316,7 +324,7 @@ def train(net, inputs, rows, targets, loss_fn, steps, tag, lr, l2, batch_size, r
     """Adam (lr, L2 as weight decay) on random minibatches of the rows (net(inputs(rows)) against targets[rows]); returns
     the last mean loss."""
     optimizer = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=l2)
-    running = []
+    running, start_time = [], time.time()
     for step in range(1, steps + 1):
         batch = rows[rng.integers(0, len(rows), batch_size)]
         loss = loss_fn(net(inputs(batch)), targets[batch])
@@ -326,7 +334,8 @@ def train(net, inputs, rows, targets, loss_fn, steps, tag, lr, l2, batch_size, r
         running.append(loss.item())
         if step % 1000 == 0 or step == steps:
             writer.add_scalar(f"losses/{tag}", np.mean(running), step)
-            print(f"{tag} step {step:6d}/{steps} loss {np.mean(running):.4f}", flush=True)
+            times = elapsed_and_left(start_time, step, steps)
+            print(f"{tag} step {step:6d}/{steps} loss {np.mean(running):.4f} | {times}", flush=True)
             last, running = np.mean(running), []
     return float(last)
 
@@ -343,13 +352,15 @@ def idm_quality(predicted, true, atari):
 
 
 # ---- Evaluation (as the T-REX scripts: MuJoCo 5 rollouts, distance and return; Atari 30 full games) ----
-def evaluate_policy(policy_net, env_id, atari, domain, episodes, seed):
-    env = (make_atari_env(env_id) if atari else make_mujoco_env(env_id))()
+def evaluate_policy(policy_net, env_id, atari, domain, episodes, seed, video_path=None):
+    render_mode = "rgb_array" if video_path else None
+    env = (make_atari_env(env_id, render_mode) if atari else make_mujoco_env(env_id, render_mode))()
     generator = torch.Generator().manual_seed(seed)
     returns, distances = [], []
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
         done, score = False, 0.0
+        frames = [env.render()] if video_path and ep == 0 else None  # video: the reset frame, then one per step
         while not done:
             with torch.no_grad():
                 out = policy_net(domain.obs_input(obs)).cpu()
@@ -362,9 +373,13 @@ def evaluate_policy(policy_net, env_id, atari, domain, episodes, seed):
             obs, reward, terminated, truncated, info = env.step(action)
             score += reward
             done = terminated or truncated
+            if frames is not None:
+                frames.append(env.render())
         returns.append(score)
         if not atari:
             distances.append(float(info["x_position"]))
+        if frames is not None:  # Atari: the console's 60 frames/s (ale-py's render_fps says 30), MaxAndSkip's 4 a step
+            save_video(video_path, frames, 60 / 4 if atari else env.metadata["render_fps"])
     env.close()
     result = {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns))}
     result["returns"] = [float(r) for r in returns]
@@ -422,8 +437,9 @@ def run(args):
             data = merge(data, extra)
     env.close()
 
-    episodes = args.eval_episodes
-    policy_metrics = evaluate_policy(policy_net, args.env, atari, domain, episodes, args.seed * 1000 + EVAL_SEED_OFFSET)
+    episodes, eval_seed = args.eval_episodes, args.seed * 1000 + EVAL_SEED_OFFSET
+    video_path = os.path.join("videos", os.path.basename(run_dir), "eval-episode-0.webp") if args.capture_video else None
+    policy_metrics = evaluate_policy(policy_net, args.env, atari, domain, episodes, eval_seed, video_path)
     # obs_rms: the MuJoCo policy's input normalisation, (obs - mean) / std with the random-interaction statistics
     obs_rms = None if atari else {"mean": domain.obs_mean, "std": domain.obs_std}
     policy = {"env": args.env, "agent": policy_net.state_dict(), "obs_rms": obs_rms, "idm": idm.state_dict()}
@@ -591,6 +607,25 @@ def save_atomic(path, save_fn):
     os.replace(tmp, path)
 
 
+def save_video(path, frames, fps):
+    """Frames as a looping animated WebP, written by Pillow (which matplotlib installs): no video codec to install. Above
+    50 frames/s every k-th frame only, since browsers show a frame of 10 ms or less for 100 ms."""
+    every = -(-int(fps) // 50)
+    first, *rest = [Image.fromarray(frame) for frame in frames[::every]]
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    save_atomic(path, lambda p: first.save(p, "WEBP", save_all=True, append_images=rest, duration=1000 * every / fps))
+
+
+def elapsed_and_left(start_time, done, total):
+    """'elapsed 0:02:05, left 1d 3:04:05': the time since start_time and, at the speed so far, the time the rest takes."""
+    elapsed = time.time() - start_time
+    texts = []
+    for seconds in map(int, (elapsed, elapsed / max(done, 1) * (total - done))):
+        days, hours, minutes = seconds // 86400, seconds // 3600 % 24, seconds // 60 % 60
+        texts.append((f"{days}d " if days else "") + f"{hours}:{minutes:02d}:{seconds % 60:02d}")
+    return f"elapsed {texts[0]}, left {texts[1]}"
+
+
 def silence_settotalmass_warning():
     """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
     warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
@@ -657,6 +692,8 @@ def read_demo_file(path, env_id):
             f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
             f"{meta.get('env_id')} or a demo file for {env_id}"
         )
+    if bad := [k for k, v in data.items() if v.dtype.kind == "f" and not np.isfinite(v).all()]:
+        raise UserError(f"demo file '{path}' has non-finite values (NaN or inf) in {', '.join(bad)}; {make}")
     return data, meta
 
 

@@ -35,11 +35,14 @@ import torch.nn.functional as F  # noqa: E402
 import torch.optim as optim  # noqa: E402
 import tyro  # noqa: E402
 from gymnasium.wrappers import FrameStackObservation  # noqa: E402
+from PIL import Image  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
 gym.register_envs(ale_py)
 
 REPO_DIR = os.path.dirname(os.path.abspath(__file__))
+if sys.platform.startswith("linux"):  # video: MuJoCo's GL backend (its docs: MUJOCO_GL); EGL renders without a display
+    os.environ.setdefault("MUJOCO_GL", "egl")
 # evaluation env seeds: seed * 1000 + EVAL_SEED_OFFSET + episode, apart from training seeds
 EVAL_SEED_OFFSET = 17
 # worst-N demos of each stage (paper §5.1.1)
@@ -111,22 +114,27 @@ class Args:
     """continue the run in runs/<run_name> from its last checkpoint"""
     cuda: bool = True
     """Atari: use the GPU when there is one"""
+    capture_video: bool = False
+    """save the first evaluation episode as an animated WebP in videos/<run_name>/"""
 
 
 # ---- Env makers (the T-REX scripts' stacks) ----
-def make_mujoco_env(env_id):
+def make_mujoco_env(env_id, render_mode=None):
+    # video: the model's camera "track" follows the body from the side (Gymnasium's default camera stays where it starts)
+    video = {"render_mode": render_mode, "camera_name": "track"} if render_mode else {}
+
     def thunk():
-        return gym.make(env_id, **ENV_KWARGS.get(env_id, {}))
+        return gym.make(env_id, **video, **ENV_KWARGS.get(env_id, {}))
 
     return thunk
 
 
-def make_atari_env(env_id, training):
+def make_atari_env(env_id, training, render_mode=None):
     """The T-REX scripts' Atari stack (OpenAI Baselines' wrappers): NoopReset(30) -> MaxAndSkip(4) -> [EpisodicLife,
     training only] -> FireReset -> 84x84 -> stack 4. Rewards unclipped: the GAIL reward replaces them."""
 
     def thunk():
-        env = MaxAndSkip(NoopReset(gym.make(env_id)))
+        env = MaxAndSkip(NoopReset(gym.make(env_id, render_mode=render_mode)))
         if training:
             env = EpisodicLife(env)
         if "FIRE" in env.unwrapped.get_action_meanings():
@@ -426,12 +434,12 @@ class EpisodeLog:
         self.writer.add_scalar("charts/gail_reward", reward, global_step)
         self.accuracies.append((acc_e, acc_p))
 
-    def progress(self, iteration, num_iterations, global_step, sps):
+    def progress(self, iteration, num_iterations, global_step, sps, times):
         if self.returns:
             accuracy_e, accuracy_p = np.mean([a for a, _ in self.accuracies]), np.mean([b for _, b in self.accuracies])
             print(
                 f"GAIL iteration {iteration:5d}/{num_iterations} step {global_step:10,d} SPS {sps:5d} | true return "
-                f"{np.mean(self.returns):8.1f} | D accuracy expert {accuracy_e:.2f} policy {accuracy_p:.2f}",
+                f"{np.mean(self.returns):8.1f} | D accuracy expert {accuracy_e:.2f} policy {accuracy_p:.2f} | {times}",
                 flush=True,
             )
             self.returns, self.accuracies = [], []
@@ -602,7 +610,8 @@ def train_gail(expert_obs, expert_actions, atari, args, device, run_dir, writer)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         sps = int((global_step - (first_iteration - 1) * batch_size) / (time.time() - start_time))  # resume: since the start
         writer.add_scalar("charts/SPS", sps, global_step)
-        episodes.progress(iteration, num_iterations, global_step, sps)  # log:
+        times = elapsed_and_left(start_time, iteration - first_iteration + 1, num_iterations - first_iteration + 1)
+        episodes.progress(iteration, num_iterations, global_step, sps, times)  # log:
         if iteration % args.save_every == 0 or iteration == num_iterations:  # resume:
             save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), ckpt, iteration, global_step)
     envs.close()
@@ -610,13 +619,15 @@ def train_gail(expert_obs, expert_actions, atari, args, device, run_dir, writer)
 
 
 # ---- Evaluation (as the T-REX scripts: MuJoCo 5 rollouts, distance and return; Atari 30 full games) ----
-def evaluate_policy(agent, obs_rms, env_id, atari, episodes, seed, device):
-    env = (make_atari_env(env_id, training=False) if atari else make_mujoco_env(env_id))()
+def evaluate_policy(agent, obs_rms, env_id, atari, episodes, seed, device, video_path=None):
+    render_mode = "rgb_array" if video_path else None
+    env = (make_atari_env(env_id, False, render_mode) if atari else make_mujoco_env(env_id, render_mode))()
     generator = torch.Generator().manual_seed(seed)
     returns, distances = [], []
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
         done, score = False, 0.0
+        frames = [env.render()] if video_path and ep == 0 else None  # video: the reset frame, then one per step
         while not done:
             with torch.no_grad():
                 if atari:
@@ -629,9 +640,13 @@ def evaluate_policy(agent, obs_rms, env_id, atari, episodes, seed, device):
             obs, reward, terminated, truncated, info = env.step(action)
             score += reward
             done = terminated or truncated
+            if frames is not None:
+                frames.append(env.render())
         returns.append(score)
         if not atari:
             distances.append(float(info["x_position"]))
+        if frames is not None:  # Atari: the console's 60 frames/s (ale-py's render_fps says 30), MaxAndSkip's 4 a step
+            save_video(video_path, frames, 60 / 4 if atari else env.metadata["render_fps"])
     env.close()
     result = {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns))}
     result["returns"] = [float(r) for r in returns]
@@ -666,7 +681,8 @@ def run(args):
     policy_state = {"env": args.env, "agent": agent.state_dict(), "obs_rms": None if obs_rms is None else obs_rms.state_dict()}
     save_atomic(os.path.join(run_dir, "policy.pt"), lambda p: torch.save(policy_state, p))
     seed = args.seed * 1000 + EVAL_SEED_OFFSET
-    policy_metrics = evaluate_policy(agent, obs_rms, args.env, atari, args.eval_episodes, seed, device)
+    video_path = os.path.join("videos", os.path.basename(run_dir), "eval-episode-0.webp") if args.capture_video else None
+    policy_metrics = evaluate_policy(agent, obs_rms, args.env, atari, args.eval_episodes, seed, device, video_path)
     writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
     m, d = policy_metrics, demo_info
     if atari:
@@ -852,6 +868,25 @@ def save_atomic(path, save_fn):
     os.replace(tmp, path)
 
 
+def save_video(path, frames, fps):
+    """Frames as a looping animated WebP, written by Pillow (which matplotlib installs): no video codec to install. Above
+    50 frames/s every k-th frame only, since browsers show a frame of 10 ms or less for 100 ms."""
+    every = -(-int(fps) // 50)
+    first, *rest = [Image.fromarray(frame) for frame in frames[::every]]
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    save_atomic(path, lambda p: first.save(p, "WEBP", save_all=True, append_images=rest, duration=1000 * every / fps))
+
+
+def elapsed_and_left(start_time, done, total):
+    """'elapsed 0:02:05, left 1d 3:04:05': the time since start_time and, at the speed so far, the time the rest takes."""
+    elapsed = time.time() - start_time
+    texts = []
+    for seconds in map(int, (elapsed, elapsed / max(done, 1) * (total - done))):
+        days, hours, minutes = seconds // 86400, seconds // 3600 % 24, seconds // 60 % 60
+        texts.append((f"{days}d " if days else "") + f"{hours}:{minutes:02d}:{seconds % 60:02d}")
+    return f"elapsed {texts[0]}, left {texts[1]}"
+
+
 def silence_settotalmass_warning():
     """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
     warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
@@ -917,6 +952,8 @@ def read_demo_file(path, env_id):
             f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "
             f"{meta.get('env_id')} or a demo file for {env_id}"
         )
+    if bad := [k for k, v in data.items() if v.dtype.kind == "f" and not np.isfinite(v).all()]:
+        raise UserError(f"demo file '{path}' has non-finite values (NaN or inf) in {', '.join(bad)}; {make}")
     return data, meta
 
 

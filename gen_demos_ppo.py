@@ -32,6 +32,7 @@ import torch.nn as nn  # noqa: E402
 import torch.optim as optim  # noqa: E402
 import tyro  # noqa: E402
 from gymnasium.wrappers import FrameStackObservation  # noqa: E402
+from PIL import Image  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
 gym.register_envs(ale_py)
@@ -44,6 +45,8 @@ SCHEDULES = {"HalfCheetah-v5": (5, 50), "Hopper-v5": (5, 40), "Ant-v5": (10, 48)
 ENV_KWARGS = {"Ant-v5": {"include_cfrc_ext_in_observation": False}}
 FORMAT_VERSION = 1
 ATARI_STACK = "NoopReset(30), MaxAndSkip(4), FireReset, gray, area-resize 84x84, stack 4"  # the meta's env_stack
+if sys.platform.startswith("linux"):  # video: MuJoCo's GL backend (its docs: MUJOCO_GL); EGL renders without a display
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def atari_schedule(env_id):
@@ -85,12 +88,16 @@ class Args:
     """Atari: no training; the paper's 12 human demos from this Atari Grand Challenge folder (App. F; see AGC_GAMES)"""
     out: Optional[str] = None
     """demo file to write; None: demos/<env>.npz (--rollout-from: demos/<env>_gail.npz, --agc-dir: demos/<env>_agc.npz)"""
+    overwrite: bool = False
+    """replace an existing --out demo file"""
     run_name: Optional[str] = None
     """TensorBoard and checkpoint folder under runs/; None: gen_demos__<env>__<seed>"""
     resume: bool = False
     """continue runs/<run_name> from its checkpoint.pt (the episode then in progress starts afresh)"""
     cuda: bool = True
     """Atari: train on the GPU when there is one"""
+    capture_video: bool = False
+    """save the last checkpoint's first demo episode as an animated WebP in videos/<run_name>/"""
 
     # PPO: Baselines' defaults, the paper's (§5.1, §5.2); CleanRL's, except Atari's 9 envs (App. D) and annealed clip
     num_envs: int = 1
@@ -119,20 +126,23 @@ class Args:
 
 # ---- Env makers ----
 # MuJoCo. The demo rollouts clip their actions themselves, so the demo file stores the applied action
-def make_mujoco_env(env_id):
+def make_mujoco_env(env_id, render_mode=None):
+    # video: the model's camera "track" follows the body from the side (Gymnasium's default camera stays where it starts)
+    video = {"render_mode": render_mode, "camera_name": "track"} if render_mode else {}
+
     def thunk():
-        return gym.make(env_id, **ENV_KWARGS.get(env_id, {}))
+        return gym.make(env_id, **video, **ENV_KWARGS.get(env_id, {}))
 
     return thunk
 
 
-def make_atari_env(env_id, training):
+def make_atari_env(env_id, training, render_mode=None):
     """Baselines' Atari stack, as the authors' code used it (the wrappers are at the end of the file): NoopReset(30) ->
     MaxAndSkip(4) -> [EpisodicLife, training only] -> FireReset -> gray 84x84 -> stack of 4 (oldest first). Rewards
     are left unclipped; make_envs clips them for training."""
 
     def thunk():
-        env = gym.make(env_id)  # NoFrameskip-v4: frameskip 1, no sticky actions
+        env = gym.make(env_id, render_mode=render_mode)  # NoFrameskip-v4: frameskip 1, no sticky actions
         env = MaxAndSkip(NoopReset(env))
         if training:
             env = EpisodicLife(env)
@@ -381,7 +391,8 @@ def train(args, writer, run_dir, demo_iterations, device):
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         sps = int((global_step - start_step) / (time.time() - start_time))  # resume: steps of this run
         writer.add_scalar("charts/SPS", sps, global_step)
-        progress = f"update {iteration:5d}/{args.num_iterations} step {global_step:10,d} SPS {sps:5d}"  # log:
+        times = elapsed_and_left(start_time, iteration - first_iteration + 1, args.num_iterations - first_iteration + 1)
+        progress = f"update {iteration:5d}/{args.num_iterations} step {global_step:10,d} SPS {sps:5d} | {times}"  # log:
         if atari and iteration % 10 == 0:  # log:
             print(progress, flush=True)
 
@@ -390,25 +401,28 @@ def train(args, writer, run_dir, demo_iterations, device):
             save_policy(run_dir, args.env, agent, obs_rms, iteration, global_step)
             extrapolation = atari and iteration in args.extrapolation_updates
             num_games = args.extrapolation_episodes if extrapolation else 1
+            last = args.capture_video and iteration == args.num_iterations  # video: the last checkpoint's first episode
+            video = os.path.join("videos", os.path.basename(run_dir), f"update_{iteration:05d}.webp") if last else None
             new = record_demos(
-                agent, obs_rms, args.env, args.seed, iteration, args.min_demo_steps, num_games, extrapolation, device
+                agent, obs_rms, args.env, args.seed, iteration, args.min_demo_steps, num_games, extrapolation, device, video
             )
             log_demos(writer, new, iteration, progress)
             demos += new
         if iteration in demo_iterations or (atari and iteration % args.save_every == 0):  # resume:
-            save_resume_state(run_dir, agent, optimizer, iteration, global_step, demos, norm)
+            save_resume_state(run_dir, agent, optimizer, iteration, global_step, demos, norm, out_path(args))
     envs.close()
     return demos
 
 
 # ---- Demonstrations (paper §5.1, §5.2: one demo per checkpoint, stochastic actions) ----
-def rollout_checkpoint(agent, obs_rms, env_id, seed, min_steps):
+def rollout_checkpoint(agent, obs_rms, env_id, seed, min_steps, video_path=None):
     """MuJoCo: full episodes of the checkpointed policy, stochastic actions, until >= min_steps steps.
     Uses its own env and torch generator, so the PPO run is the same whatever the schedule."""
-    env = make_mujoco_env(env_id)()
+    env = make_mujoco_env(env_id, render_mode="rgb_array" if video_path else None)()
     generator = torch.Generator().manual_seed(seed)
     steps, episode_lengths, episode_returns, final_x = [], [], [], []  # steps: (obs, action, reward, x after the step)
     obs, _ = env.reset(seed=seed)
+    frames = [env.render()] if video_path else None  # video: the first episode's reset frame, then one per step
     length, ret = 0, 0.0
     while True:
         with torch.no_grad():
@@ -418,9 +432,14 @@ def rollout_checkpoint(agent, obs_rms, env_id, seed, min_steps):
             action = (mean + std * torch.randn(mean.shape, generator=generator)).numpy()[0]
         action = np.clip(action, env.action_space.low, env.action_space.high)
         next_obs, reward, terminated, truncated, info = env.step(action)
+        if frames is not None:
+            frames.append(env.render())
         steps.append((obs, action, reward, info["x_position"]))
         length, ret, obs = length + 1, ret + reward, next_obs
         if terminated or truncated:
+            if frames is not None:
+                save_video(video_path, frames, env.metadata["render_fps"])
+                frames = None
             episode_lengths.append(length)
             episode_returns.append(ret)
             final_x.append(info["x_position"])
@@ -438,32 +457,39 @@ def rollout_checkpoint(agent, obs_rms, env_id, seed, min_steps):
     }
 
 
-def rollout_atari_episode(agent, env_id, seed, device):
+def rollout_atari_episode(agent, env_id, seed, device, video_path=None):
     """Atari (§5.2): one full game (no episodic life) of the checkpointed policy, stochastic actions.
     The reset seed and the actions replay it exactly; its own env and generator leave training alone."""
-    env = make_atari_env(env_id, training=False)()
+    env = make_atari_env(env_id, training=False, render_mode="rgb_array" if video_path else None)()
     generator = torch.Generator().manual_seed(seed)
     obs, _ = env.reset(seed=seed)
+    frames = [env.render()] if video_path else None  # video: the reset frame, then one per step
     actions, ret = [], 0.0
     while True:
         with torch.no_grad():
             logits = agent.actor(agent.network(torch.as_tensor(obs[None], device=device) / 255.0)).cpu()
             action = int(torch.multinomial(logits.softmax(-1), 1, generator=generator))
         obs, reward, terminated, truncated, _ = env.step(action)
+        if frames is not None:
+            frames.append(env.render())
         actions.append(action)
         ret += reward
         if terminated or truncated:
             break
     env.close()
+    if frames is not None:  # the console's 60 frames/s (ale-py's render_fps says 30), MaxAndSkip's 4 a step
+        save_video(video_path, frames, 60 / 4)
     return {"seed": seed, "actions": np.asarray(actions, np.uint8), "return": ret}
 
 
-def record_demos(agent, obs_rms, env_id, seed, update, min_steps, num_games, extrapolation, device):
+def record_demos(agent, obs_rms, env_id, seed, update, min_steps, num_games, extrapolation, device, video_path=None):
     """The demos of the policy at `update`: MuJoCo (obs_rms given) one trajectory of >= min_steps steps; Atari
-    `num_games` games, named after the update (00050, then 00050_1, ...)."""
+    `num_games` games, named after the update (00050, then 00050_1, ...). video_path: a WebP of the first episode."""
     if obs_rms is not None:
-        return [{**rollout_checkpoint(agent, obs_rms, env_id, seed * 100_000 + update, min_steps), "checkpoint": update}]
-    games = [rollout_atari_episode(agent, env_id, seed * 100_000_000 + update * 100 + k, device) for k in range(num_games)]
+        trajectory = rollout_checkpoint(agent, obs_rms, env_id, seed * 100_000 + update, min_steps, video_path)
+        return [{**trajectory, "checkpoint": update}]
+    seeds = [seed * 100_000_000 + update * 100 + k for k in range(num_games)]
+    games = [rollout_atari_episode(agent, env_id, s, device, None if k else video_path) for k, s in enumerate(seeds)]
     names = [f"{update:05d}" + (f"_{k}" if k else "") for k in range(num_games)]
     return [{**game, "checkpoint": update, "name": name, "extrapolation": extrapolation} for game, name in zip(games, names)]
 
@@ -523,7 +549,7 @@ def main():
         schedule = ("checkpoint_every", "num_checkpoints", "checkpoint_update_1", "min_demo_steps")
         meta = dict(env_id=args.env, env_kwargs=ENV_KWARGS.get(args.env, {}), seed=args.seed)
         meta.update((k, getattr(args, k)) for k in schedule)
-    save_demo_file(args.out or os.path.join("demos", f"{args.env}.npz"), demos, ale_py if atari else mujoco, **meta)
+    save_demo_file(out_path(args), demos, ale_py if atari else mujoco, **meta)
 
 
 # ---- More demo sources: more games of one checkpoint (GAIL's demos, §5.2) and human demos (App. F) ----
@@ -535,8 +561,8 @@ def rollout_saved_checkpoint(args):
         game = rollout_atari_episode(agent, args.env, args.seed * 100_000_000 + update * 100 + 10 + k, torch.device("cpu"))
         games.append({**game, "checkpoint": update, "name": f"{update:05d}_g{k}", "extrapolation": False})
         print(f"game {k}: return {game['return']:.0f}, {len(game['actions'])} steps", flush=True)
-    out_path = args.out or os.path.join("demos", f"{args.env}_gail.npz")
-    save_demo_file(out_path, games, ale_py, form="replay", env_id=args.env, seed=args.seed, rollout_from=args.rollout_from)
+    out = out_path(args)
+    save_demo_file(out, games, ale_py, form="replay", env_id=args.env, seed=args.seed, rollout_from=args.rollout_from)
 
 
 # dataset game name -> (env id, the authors' spacing: every k-th trajectory of those with distinct final scores)
@@ -624,9 +650,9 @@ def convert_agc(args):
         "episode_name": np.array([traj_id for _, (traj_id, _) in chosen]),
         "meta": demo_meta(ale_py, form="frames", env_id=args.env, source=source),
     }
-    out_path = args.out or os.path.join("demos", f"{args.env}_agc.npz")
-    save_npz(out_path, arrays)
-    print(f"wrote {out_path}: {len(chosen)} human demos, scores {chosen[0][0]:g} .. {chosen[-1][0]:g}")
+    out = out_path(args)
+    save_npz(out, arrays)
+    print(f"wrote {out}: {len(chosen)} human demos, scores {chosen[0][0]:g} .. {chosen[-1][0]:g}")
 
 
 # ---- input checks, files and resume ----
@@ -650,6 +676,25 @@ def env_defaults(env_id):
         ppo_atari = dict(num_envs=9, num_steps=128, learning_rate=2.5e-4, num_minibatches=4, update_epochs=4, clip_coef=0.1)
         defaults.update(ppo_atari, ent_coef=0.01)
     return defaults
+
+
+def save_video(path, frames, fps):
+    """Frames as a looping animated WebP, written by Pillow (which matplotlib installs): no video codec to install. Above
+    50 frames/s every k-th frame only, since browsers show a frame of 10 ms or less for 100 ms."""
+    every = -(-int(fps) // 50)
+    first, *rest = [Image.fromarray(frame) for frame in frames[::every]]
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    save_atomic(path, lambda p: first.save(p, "WEBP", save_all=True, append_images=rest, duration=1000 * every / fps))
+
+
+def elapsed_and_left(start_time, done, total):
+    """'elapsed 0:02:05, left 1d 3:04:05': the time since start_time and, at the speed so far, the time the rest takes."""
+    elapsed = time.time() - start_time
+    texts = []
+    for seconds in map(int, (elapsed, elapsed / max(done, 1) * (total - done))):
+        days, hours, minutes = seconds // 86400, seconds // 3600 % 24, seconds // 60 % 60
+        texts.append((f"{days}d " if days else "") + f"{hours}:{minutes:02d}:{seconds % 60:02d}")
+    return f"elapsed {texts[0]}, left {texts[1]}"
 
 
 def silence_settotalmass_warning():
@@ -699,6 +744,18 @@ def check_args(args):
     resume_path = os.path.join("runs", args.run_name or f"gen_demos__{args.env}__{args.seed}", "checkpoint.pt")
     if training and args.resume and not os.path.exists(resume_path):
         raise UserError(f"--resume: no checkpoint {resume_path}; pass the --run-name of the run to continue")
+    out = out_path(args)
+    if os.path.exists(out) and not args.overwrite:  # a --resume replaces the file of the run it continues, no other
+        state = training and args.resume and torch.load(resume_path, map_location="cpu", weights_only=False)
+        if not (state and state.get("out") == os.path.abspath(out)):
+            shipped = " (the shipped demos when run from the repository root)" if args.out is None else ""
+            raise UserError(f"{out} exists{shipped}; pass --out NEW.npz, or --overwrite to replace it")
+
+
+def out_path(args):
+    """The demo file a run writes: --out, else demos/<env>.npz, <env>_gail.npz (--rollout-from), <env>_agc.npz (--agc-dir)."""
+    suffix = "_gail" if args.rollout_from else "_agc" if args.agc_dir else ""
+    return args.out or os.path.join("demos", f"{args.env}{suffix}.npz")
 
 
 def load_checkpoint(path, env_id):
@@ -777,10 +834,11 @@ def save_policy(run_dir, env_id, agent, obs_rms, update, global_step):
     save_atomic(path, lambda p: torch.save({**state, "update": update, "global_step": global_step}, p))
 
 
-def save_resume_state(run_dir, agent, optimizer, update, global_step, demos, norm):
-    """runs/RUN/checkpoint.pt: what --resume needs to go on after `update` (RNG states, MuJoCo's VecNormalize statistics
-    and the demos so far)."""
+def save_resume_state(run_dir, agent, optimizer, update, global_step, demos, norm, out):
+    """runs/RUN/checkpoint.pt: what --resume needs to go on after `update` (RNG states, MuJoCo's VecNormalize statistics,
+    the demos so far and the demo file the run writes)."""
     state = {
+        "out": os.path.abspath(out),
         "agent": agent.state_dict(),
         "optimizer": optimizer.state_dict(),
         "torch_rng": torch.get_rng_state(),

@@ -37,6 +37,7 @@ import torch.nn.functional as F  # noqa: E402
 import torch.optim as optim  # noqa: E402
 import tyro  # noqa: E402
 from gymnasium.wrappers import FrameStackObservation  # noqa: E402
+from PIL import Image  # noqa: E402
 from torch.distributions.categorical import Categorical  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
@@ -142,16 +143,18 @@ class Args:
     """PPO updates between resume checkpoints"""
     resume: bool = False
     """continue the run in runs/<run_name> from its last checkpoint"""
+    capture_video: bool = False
+    """save the first evaluation episode as an animated WebP in videos/<run_name>/"""
     cuda: bool = True
     """use the GPU when there is one"""
 
 
-def make_env(env_id, training):
+def make_env(env_id, training, render_mode=None):
     """NoopReset(30) -> MaxAndSkip(4) -> [EpisodicLife, RL training only] -> FireReset -> gray 84x84 -> stack of 4,
     oldest first. No reward clipping: the true score is recorded, and T-REX's PPO never sees the true reward."""
 
     def thunk():
-        env = gym.make(env_id)  # NoFrameskip-v4: frameskip 1, no sticky actions
+        env = gym.make(env_id, render_mode=render_mode)  # NoFrameskip-v4: frameskip 1, no sticky actions
         env = MaxAndSkip(NoopReset(env))
         if training:
             env = EpisodicLife(env)
@@ -363,8 +366,9 @@ def learn_reward(frames, train_pairs, val_pairs, mask, device, writer, seed, ste
             n = step % REWARD_LOG_EVERY or REWARD_LOG_EVERY
             writer.add_scalar("losses/reward_loss", running_loss / n, step)
             writer.add_scalar("reward/train_accuracy", running_acc / n, step)
-            progress = f"loss {running_loss / n:.4f} train acc {running_acc / n:.3f} ({time.time() - t0:.0f} s)"
-            print(f"reward step {step:6d}/{steps} {progress}", flush=True)
+            progress = f"loss {running_loss / n:.4f} train acc {running_acc / n:.3f}"
+            times = elapsed_and_left(t0, step - first_step + 1, steps - first_step + 1)
+            print(f"reward step {step:6d}/{steps} {progress} | {times}", flush=True)
             running_loss, running_acc = 0.0, 0.0
             state = {"order": order, "rng": rng.bit_generator.state, "step": step}
             save_checkpoint(checkpoint_path, net=net, optimizer=optimizer, **state)  # resume: checkpoint
@@ -719,8 +723,9 @@ def train_ppo(reward_net, mask, args, device, run_dir, writer, make_envs=make_ve
         writer.add_scalar("charts/SPS", sps, global_step)
         if finished:  # log: the true score of the games that ended beside their learned return, not CleanRL's SPS line
             true_r, learned_r = np.mean(finished, 0)
+            times = elapsed_and_left(start_time, iteration - first_iteration + 1, args.num_iterations - first_iteration + 1)
             print(f"PPO update {iteration:5d}/{args.num_iterations} step {global_step:10,d} SPS {sps:5d} | last games: true "
-                  f"return {true_r:7.1f} learned {learned_r:8.1f}", flush=True)  # fmt: skip
+                  f"return {true_r:7.1f} learned {learned_r:8.1f} | {times}", flush=True)  # fmt: skip
         if iteration % args.save_every == 0 or iteration == args.num_iterations:  # resume: checkpoint
             save_ppo_checkpoint(checkpoint_path, agent, optimizer, iteration, global_step)
 
@@ -729,13 +734,14 @@ def train_ppo(reward_net, mask, args, device, run_dir, writer, make_envs=make_ve
 
 
 # ---- Policy evaluation (paper Table 1: 30 trials; here stochastic full games, no episodic life) ----
-def evaluate_policy(agent, env_id, episodes, seed, device):
-    env = make_env(env_id, training=False)()
+def evaluate_policy(agent, env_id, episodes, seed, device, video_path=None):
+    env = make_env(env_id, training=False, render_mode="rgb_array" if video_path else None)()
     generator = torch.Generator().manual_seed(seed)
     returns = []
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
         done, score = False, 0.0
+        frames = [env.render()] if video_path and ep == 0 else None  # video: the reset frame, then one per step
         while not done:
             with torch.no_grad():
                 logits = agent.actor(agent.network(torch.as_tensor(obs[None], device=device) / 255.0)).cpu()
@@ -744,7 +750,11 @@ def evaluate_policy(agent, env_id, episodes, seed, device):
             )
             score += reward
             done = terminated or truncated
+            if frames is not None:
+                frames.append(env.render())
         returns.append(score)
+        if frames is not None:  # the console's 60 frames/s (ale-py's render_fps says 30), MaxAndSkip's 4 a step
+            save_video(video_path, frames, 60 / 4)
     env.close()
     return {
         "episodes": episodes,
@@ -818,7 +828,9 @@ def run(args, make_envs=make_vector_env):
         agent, total_steps = train_ppo(net, mask, args, device, run_dir, writer, make_envs)
         policy = {"env": args.env, "agent": agent.state_dict(), "obs_rms": None}  # Atari: no observation normalisation
         save_atomic(os.path.join(run_dir, "policy.pt"), lambda p: torch.save(policy, p))
-        policy_metrics = evaluate_policy(agent, args.env, args.eval_episodes, args.seed * 1000 + EVAL_SEED_OFFSET, device)
+        video_path = os.path.join("videos", os.path.basename(run_dir), "eval-episode-0.webp") if args.capture_video else None
+        eval_seed = args.seed * 1000 + EVAL_SEED_OFFSET
+        policy_metrics = evaluate_policy(agent, args.env, args.eval_episodes, eval_seed, device, video_path)
         writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
         print(
             f"policy: score {policy_metrics['mean_return']:.1f} +- {policy_metrics['std_return']:.1f} over "
@@ -1012,6 +1024,9 @@ def read_demo_arrays(path, env_id):
     if "frames" in data and (data["frames"].dtype != np.uint8 or data["frames"].shape[1:] != (84, 84)):
         got = f"{data['frames'].dtype} {data['frames'].shape}"
         raise UserError(f"'{path}': frames must be uint8 (N, 84, 84) preprocessed frames, got {got}")
+    if bad := [k for k, v in data.items() if v.dtype.kind == "f" and not np.isfinite(v).all()]:
+        what = f"non-finite values (NaN or inf) in {', '.join(bad)}"
+        raise UserError(f"demo file '{path}' has {what}; regenerate it: python gen_demos_ppo.py --env {env_id}")
     return data, meta
 
 
@@ -1056,6 +1071,8 @@ def read_preferences(path, demos):
     for line, row in enumerate(([c.strip() for c in row] for row in rows[1:]), start=2):
         if not row:
             continue
+        if len(row) > len(header):
+            raise UserError(f"'{path}' line {line}: {len(row)} fields, the header has {len(header)}; remove the extra field")
         if len(row) < 3 or row[2] not in ("0", "1"):
             raise UserError(f"'{path}' line {line}: expected A,B,label with label 0 or 1, got {','.join(row)}")
         unknown = [n for n in row[:2] if n not in index]
@@ -1161,6 +1178,25 @@ def save_atomic(path, save_fn):
     tmp = path + ".tmp"
     save_fn(tmp)
     os.replace(tmp, path)
+
+
+def save_video(path, frames, fps):
+    """Frames as a looping animated WebP, written by Pillow (which matplotlib installs): no video codec to install. Above
+    50 frames/s every k-th frame only, since browsers show a frame of 10 ms or less for 100 ms."""
+    every = -(-int(fps) // 50)
+    first, *rest = [Image.fromarray(frame) for frame in frames[::every]]
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    save_atomic(path, lambda p: first.save(p, "WEBP", save_all=True, append_images=rest, duration=1000 * every / fps))
+
+
+def elapsed_and_left(start_time, done, total):
+    """'elapsed 0:02:05, left 1d 3:04:05': the time since start_time and, at the speed so far, the time the rest takes."""
+    elapsed = time.time() - start_time
+    texts = []
+    for seconds in map(int, (elapsed, elapsed / max(done, 1) * (total - done))):
+        days, hours, minutes = seconds // 86400, seconds // 3600 % 24, seconds // 60 % 60
+        texts.append((f"{days}d " if days else "") + f"{hours}:{minutes:02d}:{seconds % 60:02d}")
+    return f"elapsed {texts[0]}, left {texts[1]}"
 
 
 def env_from_argv(argv, default):

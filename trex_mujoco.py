@@ -27,6 +27,7 @@ import torch.nn.functional as F
 import torch.optim as optim
 import tyro
 from gymnasium.envs.mujoco import MujocoEnv
+from PIL import Image
 from torch.utils.tensorboard import SummaryWriter
 
 # Env options that differ from Gymnasium's defaults, the same as gen_demos_ppo.py's: Ant-v5 without the
@@ -37,6 +38,8 @@ STAGES = {"HalfCheetah-v5": (9, 12, 24), "Hopper-v5": (9, 12, 18), "Ant-v5": (12
 # evaluation env seeds: seed * 1000 + EVAL_SEED_OFFSET + episode, apart from training seeds
 EVAL_SEED_OFFSET = 17
 REPO_DIR = os.path.dirname(os.path.abspath(__file__))
+if sys.platform.startswith("linux"):  # video: MuJoCo's GL backend (its docs: MUJOCO_GL); EGL renders without a display
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 @dataclass
@@ -122,12 +125,17 @@ class Args:
     """PPO iterations between resume checkpoints"""
     resume: bool = False
     """continue the run in runs/<run_name> from its last checkpoint"""
+    capture_video: bool = False
+    """save the first evaluation episode as an animated WebP in videos/<run_name>/"""
 
 
-def make_env(env_id):
+def make_env(env_id, render_mode=None):
     # no ClipAction wrapper: the script clips actions itself, so that the demo files see the action the env applied
+    # video: the model's camera "track" follows the body from the side (Gymnasium's default camera stays where it starts)
+    video = {"render_mode": render_mode, "camera_name": "track"} if render_mode else {}
+
     def thunk():
-        return gym.make(env_id, **ENV_KWARGS.get(env_id, {}))
+        return gym.make(env_id, **video, **ENV_KWARGS.get(env_id, {}))
 
     return thunk
 
@@ -272,6 +280,7 @@ def learn_reward(obs_flat, train_pairs, val_pairs, writer, seed, snippet_len, st
     minibatch_rngs = [np.random.default_rng([seed, k, 1]) for k in range(ensemble_size)]
     optimizer = optim.Adam(ensemble.parameters(), lr=lr)
     rows = np.arange(ensemble_size)[:, None]
+    start_time = time.time()
     for step in range(1, steps + 1):
         mb = np.stack([rng.integers(num_pairs, size=batch_size) for rng in minibatch_rngs])
         starts = np.concatenate([start_a[rows, mb], start_b[rows, mb]], 1)
@@ -289,7 +298,8 @@ def learn_reward(obs_flat, train_pairs, val_pairs, writer, seed, snippet_len, st
                 writer.add_scalar(f"reward/loss_member{k}", member_loss[k].item(), step)
                 writer.add_scalar(f"reward/val_accuracy_member{k}", val_acc[k], step)
             mean_loss = member_loss.mean().item()
-            print(f"\rreward nets step {step:6d}/{steps} loss {mean_loss:.4f} val acc {val_acc.mean():.3f}", end="")
+            print(f"\rreward nets step {step:6d}/{steps} loss {mean_loss:.4f} val acc {val_acc.mean():.3f} | "
+                  f"{elapsed_and_left(start_time, step, steps)}", end="")  # fmt: skip
     print()
     with torch.inference_mode():
         ensemble.member_std.copy_(ensemble(obs_flat).std(1))
@@ -654,8 +664,9 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
         writer.add_scalar("charts/SPS", sps, global_step)  # resume: steps of this process
         if finished:  # log:
             true_r, learned_r, distance = np.mean(finished, 0)
-            print(f"PPO iteration {iteration:4d}/{num_iterations} step {global_step:9,d} SPS {sps:5d} | last episodes: "
-                  f"true return {true_r:8.1f} learned {learned_r:8.1f} distance {distance:7.2f}", flush=True)  # fmt: skip
+            times = elapsed_and_left(start_time, iteration - first_iteration + 1, num_iterations - first_iteration + 1)
+            print(f"PPO iteration {iteration:4d}/{num_iterations} step {global_step:9,d} SPS {sps:5d} | last episodes: true "
+                  f"return {true_r:8.1f} learned {learned_r:8.1f} distance {distance:7.2f} | {times}", flush=True)  # fmt: skip
         if iteration % args.save_every == 0 or iteration == num_iterations:  # resume:
             save_checkpoint(ckpt_path, state, iteration, global_step)
     envs.close()
@@ -663,13 +674,14 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
 
 
 # ---- Policy evaluation (paper §5.1: forward distance = final x position, 5 stochastic rollouts) ----
-def evaluate_policy(agent, obs_rms, env_id, episodes, seed):
-    env = make_env(env_id)()
+def evaluate_policy(agent, obs_rms, env_id, episodes, seed, video_path=None):
+    env = make_env(env_id, render_mode="rgb_array" if video_path else None)()
     returns, distances = [], []
     generator = torch.Generator().manual_seed(seed)
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
         done, ep_return = False, 0.0
+        frames = [env.render()] if video_path and ep == 0 else None  # video: the reset frame, then one per step
         while not done:
             with torch.inference_mode():
                 mean = agent.actor_mean(torch.as_tensor(obs_rms.normalize(obs[None]), dtype=torch.float32))
@@ -677,8 +689,12 @@ def evaluate_policy(agent, obs_rms, env_id, episodes, seed):
             obs, reward, terminated, truncated, info = env.step(np.clip(action, env.action_space.low, env.action_space.high))
             ep_return += reward
             done = terminated or truncated
+            if frames is not None:
+                frames.append(env.render())
         returns.append(ep_return)
         distances.append(float(info["x_position"]))
+        if frames is not None:
+            save_video(video_path, frames, env.metadata["render_fps"])
     env.close()
     return {"episodes": episodes, "mean_return": float(np.mean(returns)), "std_return": float(np.std(returns)),
             "mean_distance": float(np.mean(distances)), "std_distance": float(np.std(distances)),
@@ -732,13 +748,14 @@ def run(args):
           f"Pearson all {m['pearson_all']:.3f}")  # fmt: skip
 
     # PPO on the learned reward, then the policy's evaluation
-    policy_metrics, total_steps = None, 0
+    policy_metrics, total_steps, t_reward = None, 0, time.time()
     if not args.reward_only:
         torch.set_num_threads(1)  # speed: PPO's small MLPs run fastest on one thread
         agent, obs_rms, total_steps = train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer)
         save_policy(os.path.join(run_dir, "policy.pt"), agent, obs_rms, args.env)
         eval_seed = args.seed * 1000 + EVAL_SEED_OFFSET
-        policy_metrics = evaluate_policy(agent, obs_rms, args.env, args.eval_episodes, eval_seed)
+        video_path = os.path.join("videos", os.path.basename(run_dir), "eval-episode-0.webp") if args.capture_video else None
+        policy_metrics = evaluate_policy(agent, obs_rms, args.env, args.eval_episodes, eval_seed, video_path)
         writer.add_scalar("eval/mean_distance", policy_metrics["mean_distance"], total_steps)
         writer.add_scalar("eval/mean_return", policy_metrics["mean_return"], total_steps)
         print(f"policy: distance {policy_metrics['mean_distance']:.2f} +- {policy_metrics['std_distance']:.2f}, "
@@ -750,6 +767,7 @@ def run(args):
                "num_demos": num_train, "ranking": args.ranking, "noise_swaps": args.noise_swaps,
                "total_order_correctness": correctness, "demos": demo_stats, "reward": reward_metrics, "policy": policy_metrics,
                "ctrl_cost": args.ctrl_cost, "total_timesteps": total_steps, "wall_time_s": time.time() - t0,
+               "phase_wall_time_s": {"demos_and_reward": t_reward - t0, "ppo_and_evaluation": time.time() - t_reward},
                "cpu_time_s": time.process_time(),  # all threads of this process, however many runs shared the cores
                "command": "python " + " ".join(sys.argv), "args": vars(args)}  # fmt: skip
     save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))
@@ -779,6 +797,25 @@ def save_atomic(path, save_fn):
     os.replace(tmp, path)
 
 
+def save_video(path, frames, fps):
+    """Frames as a looping animated WebP, written by Pillow (which matplotlib installs): no video codec to install. Above
+    50 frames/s every k-th frame only, since browsers show a frame of 10 ms or less for 100 ms."""
+    every = -(-int(fps) // 50)
+    first, *rest = [Image.fromarray(frame) for frame in frames[::every]]
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    save_atomic(path, lambda p: first.save(p, "WEBP", save_all=True, append_images=rest, duration=1000 * every / fps))
+
+
+def elapsed_and_left(start_time, done, total):
+    """'elapsed 0:02:05, left 1d 3:04:05': the time since start_time and, at the speed so far, the time the rest takes."""
+    elapsed = time.time() - start_time
+    texts = []
+    for seconds in map(int, (elapsed, elapsed / max(done, 1) * (total - done))):
+        days, hours, minutes = seconds // 86400, seconds // 3600 % 24, seconds // 60 % 60
+        texts.append((f"{days}d " if days else "") + f"{hours}:{minutes:02d}:{seconds % 60:02d}")
+    return f"elapsed {texts[0]}, left {texts[1]}"
+
+
 def silence_settotalmass_warning():
     """mujoco 4 warns about Gymnasium's XML attribute 'settotalmass' on every model load and writes each
     warning to MUJOCO_LOG.TXT in the working directory; drop that one message, keep all others."""
@@ -801,7 +838,7 @@ def load_demos(path, env_id):
         with np.load(path, allow_pickle=False) as f:
             if missing := [k for k in DEMO_KEYS if k not in f.files]:
                 raise UserError(f"'{path}' is not a demo file (missing {', '.join(missing)}); make one with: {make}")
-            data = {k: f[k] for k in ("obs", "traj_ptr", "episode_ptr", "traj_checkpoint", "traj_return", "traj_distance")}
+            data = {k: f[k] for k in DEMO_KEYS if k != "meta"}
             meta = json.loads(str(f["meta"]))
     except UserError:
         raise
@@ -811,6 +848,8 @@ def load_demos(path, env_id):
         raise UserError(f"cannot read demo file '{path}' ({type(e).__name__}): it is corrupt; regenerate it: {make}") from None
     if meta.get("env_id") != env_id:
         raise UserError(f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env {meta.get('env_id')}")
+    if bad := [k for k in ("obs", "rewards", "traj_return", "traj_distance") if not np.isfinite(data[k]).all()]:
+        raise UserError(f"demo file '{path}' has non-finite values (NaN or inf) in {', '.join(bad)}; regenerate it: {make}")
     if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
         options = f"{meta.get('env_kwargs', {})}, this script uses {ENV_KWARGS.get(env_id, {})}"
         raise UserError(f"demo file '{path}' was made with env options {options}; regenerate it: {make}")

@@ -32,6 +32,8 @@ SHARED_CODE = (
     "read_demo_file",
     "cached_replay",
     "write_results",
+    "save_video",
+    "elapsed_and_left",
 )
 SHARED_TABLES = ("ENV_KWARGS", "STAGES", "EVAL_SEED_OFFSET")
 

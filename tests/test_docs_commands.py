@@ -9,7 +9,8 @@ them: comments and line continuations, `VAR="..."` assignments and `for VAR in A
 ($VAR expands), pipes, redirections and `;`/`&&` end a command, `--help` is dropped (the rest still parses), and the
 docs' placeholders (ENV, S, W, C, <...>) stand for an example value. A fenced block whose first line is a comment
 naming a commit (`# ran at commit 2306ac2 ...`) records runs of an older version: its commands parse against the
-scripts of that commit (`git show`), so that results keep the exact command that made them.
+scripts of that commit (`git show`), so that results keep the exact command that made them; a script missing at that
+commit fails the test, since its command cannot be checked.
 """
 
 import ast
@@ -146,8 +147,8 @@ def load(script, commit=None):
         name = f"{name}__at_{commit}"
         try:
             source = subprocess.run(["git", "-C", REPO, "show", f"{commit}:{script}"], capture_output=True, check=True).stdout
-        except (OSError, subprocess.CalledProcessError):
-            pytest.skip(f"{script} at commit {commit} is not in this clone")
+        except (OSError, subprocess.CalledProcessError):  # a command that cannot be checked is a docs error
+            pytest.fail(f"{script} does not exist at commit {commit}, which the docs say ran it; name the commit that has it")
         path = os.path.join(OLD_SCRIPTS.name, f"{commit}_{os.path.basename(script)}")
         with open(path, "wb") as f:
             f.write(source)

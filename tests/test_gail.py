@@ -1,5 +1,6 @@
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -9,6 +10,8 @@ import gail
 from conftest import REPO, run_main
 
 HALFCHEETAH = os.path.join(REPO, "demos", "HalfCheetah-v5.npz")
+HOPPER = os.path.join(REPO, "demos", "Hopper-v5.npz")
+BREAKOUT_GAIL = os.path.join(REPO, "demos", "BreakoutNoFrameskip-v4_gail.npz")
 
 
 def test_gail_reward_is_minus_log_one_minus_d_and_stays_finite():
@@ -88,6 +91,34 @@ def test_tiny_atari_run_on_games_of_one_checkpoint(tiny_gail_atari_run):
     assert (run_dir / "checkpoint.pt").exists()
 
 
+def test_capture_video_saves_the_first_evaluation_episode(tmp_path, monkeypatch):
+    """--capture-video, headless (no DISPLAY): videos/<run>/eval-episode-0.webp holds the reset frame and one per step of
+    the evaluation episode, every 3rd of them (Hopper renders at 125 fps); the policy of one PPO update falls in tens of
+    steps. The progress line tells the time elapsed and left."""
+    from PIL import Image
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    steps, saved, make, save = [], [], gail.make_mujoco_env, gail.save_video
+
+    def counted(env_id, render_mode=None):  # the env that renders, the evaluation's, counts its steps
+        env = make(env_id, render_mode)()
+        if render_mode:
+            step = env.step
+            env.step = lambda action: (steps.append(action), step(action))[1]
+        return lambda: env
+
+    monkeypatch.setattr(gail, "make_mujoco_env", counted)
+    monkeypatch.setattr(gail, "save_video", lambda p, frames, fps: (saved.append((len(frames), fps)), save(p, frames, fps)))
+    tiny = ["--total-timesteps", "256", "--num-steps", "256", "--update-epochs", "1", "--disc-warmup", "1"]
+    tiny += ["--eval-episodes", "1"]
+    result = run_main("gail.py", "--env", "Hopper-v5", *tiny, "--capture-video", "--run-name", "v", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    video = tmp_path / "videos" / "v" / "eval-episode-0.webp"
+    assert steps and saved == [(len(steps) + 1, 125)]
+    assert video.stat().st_size > 0 and Image.open(video).n_frames == len(range(0, len(steps) + 1, 3))
+    assert re.search(r"GAIL iteration +1/1 .* \| elapsed \d+:\d\d:\d\d, left 0:00:00\n", result.stdout), result.stdout
+
+
 def test_env_dependent_defaults_are_filled_before_parsing():
     assert gail.env_from_argv(["--seed", "2", "--env", "Hopper-v5"], "HalfCheetah-v5") == "Hopper-v5"
     assert gail.env_from_argv(["--env-id=BreakoutNoFrameskip-v4"], "HalfCheetah-v5") == "BreakoutNoFrameskip-v4"
@@ -122,11 +153,20 @@ def test_env_dependent_defaults_are_filled_before_parsing():
         (["--save-every", "0"], "--save-every must be at least 1"),
         (["--demos", "TEXT"], "is not a demo file (not an .npz archive)"),
         (["--run-name", "gone", "--resume"], "--resume: no run folder"),
+        (["--env", "Hopper-v5", "--demos", "NAN"], "demo file 'bad.npz' has non-finite values (NaN or inf) in obs;"),
+        (["--env", "BreakoutNoFrameskip-v4", "--demos", "INF"], "has non-finite values (NaN or inf) in episode_return"),
     ],
 )
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
     (tmp_path / "notes.txt").write_text("a text file, not a demo file\n")
     args = [str(tmp_path / "notes.txt") if a == "TEXT" else a for a in args]
+    if "NAN" in args or "INF" in args:  # the shipped demos with one NaN observation, or one infinite score
+        path, key, value = (HOPPER, "obs", np.nan) if "NAN" in args else (BREAKOUT_GAIL, "episode_return", np.inf)
+        with np.load(path) as f:
+            data = {k: f[k] for k in f.files}
+        data[key].flat[7] = value
+        np.savez(tmp_path / "bad.npz", **data)
+        args = ["bad.npz" if a in ("NAN", "INF") else a for a in args]
     args += [] if "--run-name" in args else ["--run-name", "bad"]
     result = run_main("gail.py", *args, cwd=tmp_path)
     assert result.returncode == 1

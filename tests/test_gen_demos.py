@@ -1,6 +1,7 @@
 import json
 import os
 import re
+import shutil
 import sys
 
 import numpy as np
@@ -181,6 +182,65 @@ def test_resume_continues_from_the_last_checkpoint(tiny_gen_demos_mujoco_runs, t
         np.testing.assert_array_equal(f["obs"][: first_ptr[-1]], first_obs)
     missing = run_main("gen_demos_ppo.py", *TINY_PPO, "--run-name", "nope", "--resume", cwd=tmp_path)
     assert missing.returncode == 1 and "no checkpoint runs/nope/checkpoint.pt" in missing.stderr
+    # a --resume replaces its run's own demo file (m.npz, above), no other
+    shutil.copytree(work / "runs" / "m", tmp_path / "runs" / "m")
+    (tmp_path / "m.npz").write_bytes(b"another run's demos")
+    other = run_main("gen_demos_ppo.py", "--env", "Hopper-v5", "--run-name", "m", "--out", "m.npz", "--resume", cwd=tmp_path)
+    assert other.returncode == 1 and "m.npz exists; pass --out NEW.npz, or --overwrite" in other.stderr, other.stderr
+
+
+@pytest.mark.parametrize(
+    "args, out",
+    [
+        (["--env", "Hopper-v5"], "demos/Hopper-v5.npz"),
+        (["--env", "Hopper-v5", "--out", "mine.npz"], "mine.npz"),
+        (["--env", "BreakoutNoFrameskip-v4", "--rollout-from", "x.pt"], "demos/BreakoutNoFrameskip-v4_gail.npz"),
+        (["--env", "VideoPinballNoFrameskip-v4", "--agc-dir", "agc"], "demos/VideoPinballNoFrameskip-v4_agc.npz"),
+    ],
+)
+def test_an_existing_demo_file_is_kept_without_overwrite(tmp_path, args, out):
+    """Every output mode refuses to replace its demo file in one line, before any run folder or output (the shipped
+    demos/<env>.npz, when run from the repository root); --overwrite replaces it (test_capture_video_...)."""
+    os.makedirs(tmp_path / "demos")
+    (tmp_path / out).write_bytes(b"an earlier demo file")
+    result = run_main("gen_demos_ppo.py", *args, cwd=tmp_path)
+    assert result.returncode == 1
+    lines = result.stderr.strip().splitlines()
+    shipped = "" if "--out" in args else " (the shipped demos when run from the repository root)"
+    assert lines == [f"error: {out} exists{shipped}; pass --out NEW.npz, or --overwrite to replace it"], result.stderr
+    assert (tmp_path / out).read_bytes() == b"an earlier demo file" and not (tmp_path / "runs").exists()
+
+
+def test_capture_video_records_the_last_checkpoints_first_episode_and_changes_no_demo(tmp_path, monkeypatch, capsys):
+    """--capture-video, headless (no DISPLAY): videos/<run>/update_00002.webp holds the reset frame and one per step of
+    the first episode of the last checkpoint's demo, every 3rd of them (Hopper renders at 125 fps); the demos are the
+    same as without it. The second run replaces the first's demo file (--overwrite). Progress lines tell the time left."""
+    from PIL import Image
+
+    import gen_demos_ppo
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    saved, save = [], gen_demos_ppo.save_video
+    monkeypatch.setattr(gen_demos_ppo, "save_video", lambda p, f, fps: (saved.append((len(f), fps)), save(p, f, fps)))
+    args = ["--env", "Hopper-v5", "--num-steps", "256", "--num-minibatches", "4", "--min-demo-steps", "100"]
+    args += ["--checkpoint-every", "1", "--num-checkpoints", "2", "--out", "d.npz"]
+    demos = []
+    for extra in (["--run-name", "plain"], ["--run-name", "v", "--capture-video", "--overwrite"]):
+        monkeypatch.setattr(sys, "argv", ["gen_demos_ppo.py", *args, *extra])
+        gen_demos_ppo.main()
+        with np.load(tmp_path / "d.npz") as f:
+            demos.append({k: f[k] for k in f.files})
+    plain, video = demos
+    assert "--capture-video --overwrite" in str(video["meta"]) and sorted(plain) == sorted(video)
+    assert all(np.array_equal(plain[k], video[k]) for k in plain if k != "meta")
+    assert json.loads(str(plain["meta"])) | {"command": ""} == json.loads(str(video["meta"])) | {"command": ""}
+    assert not (tmp_path / "videos" / "plain").exists() and os.listdir(tmp_path / "videos" / "v") == ["update_00002.webp"]
+    start = video["traj_ptr"][1]  # the demo of update 2 (update 1's is the first), its first episode
+    length = video["episode_ptr"][video["episode_ptr"] > start][0] - start
+    assert saved == [(length + 1, 125)]
+    assert Image.open(tmp_path / "videos" / "v" / "update_00002.webp").n_frames == len(range(0, length + 1, 3))
+    assert re.search(r"update +2/2 .* \| elapsed \d+:\d\d:\d\d, left 0:00:00 \| demo 2:", capsys.readouterr().out)
 
 
 def test_atari_resume_state_is_saved_between_demo_updates(tmp_path, monkeypatch):

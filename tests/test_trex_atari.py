@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import trex_atari as ta
@@ -417,10 +418,23 @@ def test_a_reward_model_that_fails_to_load_leaves_no_run_folder(tiny_atari_demos
         (["--max-snippet-len", "50"], "need 1 <= --min-snippet-len < --max-snippet-len"),
         (["--total-timesteps", "100"], "one PPO update is --num-envs x --num-steps = 1152 agent steps"),
         (["--num-minibatches", "5000"], "--num-minibatches at most that"),
+        (
+            ["--demos", "nan.npz"],
+            "demo file 'nan.npz' has non-finite values (NaN or inf) in episode_return; regenerate it: python gen_demos_ppo.py",
+        ),
+        (
+            ["--demos", "own.npz", "--preferences", "labels.csv"],
+            "'labels.csv' line 3: 6 fields, the header has 5; remove the extra field",
+        ),
     ],
 )
 def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
     (tmp_path / "notes.txt").write_text("not a demo file, just notes\n")
+    for name, scores in (("own.npz", [0.0, 1.0]), ("nan.npz", [np.nan, 1.0])):  # frames form: 2 demos of 3 frames
+        meta = json.dumps({"env_id": ENV})
+        frames, ptr = np.zeros((6, 84, 84), np.uint8), [0, 3, 6]
+        np.savez(tmp_path / name, frames=frames, episode_ptr=ptr, episode_return=scores, episode_name=["1", "2"], meta=meta)
+    (tmp_path / "labels.csv").write_text("A,B,label,scoreA,scoreB\n1,2,1,0,1\n2,1,0,1,0,9\n")
     result = run_main("trex_atari.py", *args, "--run-name", "bad", cwd=tmp_path)
     assert result.returncode == 1
     lines = [line for line in result.stderr.splitlines() if line.strip() and not line.startswith(("A.L.E", "[Powered"))]
@@ -429,6 +443,34 @@ def test_bad_input_gives_one_clear_line(tmp_path, args, expected):
         assert lines[0].startswith("warning: no score mask for Asterix")
     assert "pickle" not in result.stderr
     assert not (tmp_path / "runs").exists()
+
+
+def test_capture_video_saves_the_first_evaluation_game_one_frame_a_step(tmp_path, monkeypatch):
+    """A fresh agent's games: the video holds the 210x160 screen after the first game's reset and after each of its steps,
+    at 15 steps a second (the console's 60 frames/s, 4 a step); WebP shows a repeated frame as one of longer duration.
+    Without a video path the env does not render."""
+    made, make_env = [], ta.make_env
+
+    def counted(*args, **kwargs):  # the evaluation env, with the length of each game
+        env = gym.wrappers.RecordEpisodeStatistics(make_env(*args, **kwargs)())
+        made.append(env)
+        return lambda: env
+
+    monkeypatch.setattr(ta, "make_env", counted)
+    torch.manual_seed(0)
+    agent = ta.Agent(types.SimpleNamespace(single_action_space=gym.spaces.Discrete(4)))
+    path = tmp_path / "videos" / "run" / "eval-episode-0.webp"
+    ta.evaluate_policy(agent, ENV, 2, 17, "cpu", str(path))
+    video, ends = Image.open(path), []
+    for i in range(video.n_frames):
+        video.seek(i)
+        video.load()
+        ends.append(video.info["timestamp"] + video.info["duration"])
+    length = made[0].length_queue[0]
+    assert path.stat().st_size > 0 and video.size == (160, 210) and os.listdir(path.parent) == [path.name]
+    assert ends[-1] == pytest.approx(1000 * (length + 1) / 15, abs=1) and 1 < video.n_frames <= length + 1
+    ta.evaluate_policy(agent, ENV, 1, 17, "cpu")
+    assert made[0].render_mode == "rgb_array" and made[1].render_mode is None
 
 
 # ---- PPO on the learned reward (paper §5.2) ----

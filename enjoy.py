@@ -1,0 +1,244 @@
+"""Watch an agent without training (CleanRL's enjoy.py idea): one episode of a saved policy, or one trajectory of a demo
+file, as a looping animated WebP and, with --strip, a PNG strip of frames at fixed intervals. Given both, the demo is
+drawn beside the policy (and above it in the strip), as in the paper's policy-visualization figure (App. "Policy
+visualization").
+
+    python enjoy.py --policy runs/RUN/policy.pt                  # trex_mujoco.py, trex_atari.py, bco.py or gail.py
+    python enjoy.py --demos demos/HalfCheetah-v5.npz --trajectory 8 --policy runs/RUN/policy.pt --strip strip.png
+
+A policy plays with stochastic actions, as the scripts' evaluation does. A MuJoCo demo is drawn from its recorded
+states (the file keeps qpos without x, qvel and x; Ant's y is not kept and is drawn at 0); an Atari demo is replayed from
+its reset seed and actions (a frames-form file only has the 84x84 gray frames, drawn as they are). MuJoCo renders
+headless with MUJOCO_GL=egl, the default here on Linux.
+"""
+
+import json
+import os
+import sys
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Optional
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import torch
+import tyro
+from PIL import Image, ImageDraw, ImageFont
+
+import bco
+import trex_atari as ta
+import trex_mujoco as tm
+
+
+@dataclass
+class Args:
+    policy: Optional[str] = None
+    """a saved policy: runs/RUN/policy.pt of trex_mujoco.py, trex_atari.py, bco.py, gail.py, or a gen_demos_ppo.py
+    checkpoint runs/RUN/checkpoints/update_XXXXX.pt"""
+    demos: Optional[str] = None
+    """a demo file of gen_demos_ppo.py"""
+    trajectory: int = -1
+    """which trajectory of --demos, by rank of true return: 0 the worst, -1 the best (stage k's best demo: its size - 1)"""
+    seed: int = 1
+    """env reset seed and action-sampling seed of the policy's episode"""
+    max_steps: int = 1000
+    """agent steps drawn at most"""
+    every: int = 1
+    """keep every k-th step in the animation (a smaller file)"""
+    width: int = 320
+    """MuJoCo frame width (Atari frames are the 160x210 screen)"""
+    height: int = 240
+    """MuJoCo frame height"""
+    out: Optional[str] = None
+    """the animated WebP (None: videos/<policy run or demo file name>.webp)"""
+    strip: Optional[str] = None
+    """also a PNG strip of --strip-frames frames at fixed intervals (None: no strip)"""
+    strip_frames: int = 6
+    """frames in the strip"""
+
+
+def make_render_env(env_id, args):
+    if is_atari(env_id):
+        return ta.make_env(env_id, training=False, render_mode="rgb_array")()
+    size = {"width": args.width, "height": args.height, "camera_name": "track"}  # the side camera that follows the body
+    return gym.make(env_id, render_mode="rgb_array", **size, **tm.ENV_KWARGS.get(env_id, {}))
+
+
+def frames_per_second(env):
+    """Steps per second of real time: MuJoCo's render_fps is 1 / (its step's dt); an Atari step is 4 of the console's 60
+    frames/s (MaxAndSkip; ale-py's render_fps says 30 for every game)."""
+    return 60 / 4 if is_atari(env.spec.id) else env.metadata["render_fps"]
+
+
+def is_atari(env_id):
+    return "ale_py" in str(gym.spec(env_id).entry_point)
+
+
+def policy_actor(state, env):
+    """obs -> action of a saved policy, sampled as the scripts' evaluation samples it."""
+    weights, generator = state["agent"], torch.Generator().manual_seed(0)
+    bco_net = "net.0.weight" in weights  # BCO's nets; the other scripts save PPO's Agent
+    if isinstance(env.action_space, gym.spaces.Discrete):  # Atari: categorical over the logits
+        net = bco.DQNNet(4, env.action_space.n) if bco_net else ta.Agent(SimpleNamespace(single_action_space=env.action_space))
+        net.load_state_dict(weights)
+        logits = net if bco_net else lambda x: net.actor(net.network(x / 255.0))
+        return lambda obs: int(torch.multinomial(logits(torch.as_tensor(obs[None])).softmax(-1), 1, generator=generator))
+    obs_dim, act_dim, rms = env.observation_space.shape[0], env.action_space.shape[0], state["obs_rms"]
+    net = bco.MLP(obs_dim, 2 * act_dim) if bco_net else tm.Agent(obs_dim, act_dim)
+    net.load_state_dict(weights)
+
+    def act(obs):
+        if bco_net:  # mean and log-std from one MLP; inputs over the random data's mean and std
+            mean, log_std = net(torch.as_tensor((obs[None] - rms["mean"]) / rms["std"], dtype=torch.float32)).chunk(2, -1)
+            log_std = log_std.clamp(-5, 2)
+        else:  # inputs normalised as VecNormalize does
+            x = np.clip((obs[None] - rms["mean"]) / np.sqrt(rms["var"] + 1e-8), -10.0, 10.0)
+            mean, log_std = net.actor_mean(torch.as_tensor(x, dtype=torch.float32)), net.actor_logstd
+        action = (mean + log_std.exp() * torch.randn(mean.shape, generator=generator)).numpy()[0]
+        return np.clip(action, env.action_space.low, env.action_space.high)
+
+    return act
+
+
+def read_env_id(path, policy):
+    """The env a saved policy or a demo file was made for."""
+    try:
+        if policy:
+            return torch.load(path, map_location="cpu", weights_only=False)["env"]
+        with np.load(path, allow_pickle=False) as f:
+            return json.loads(str(f["meta"]))["env_id"]
+    except Exception as e:
+        raise tm.UserError(
+            f"cannot read '{path}' as a {'saved policy' if policy else 'demo file'} ({type(e).__name__})"
+        ) from None
+
+
+def play_policy(path, env_id, args):
+    """One episode of the policy at path (at most --max-steps steps): (frames, caption, frames per second)."""
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    env = make_render_env(env_id, args)
+    act, score = policy_actor(state, env), 0.0
+    with torch.inference_mode():
+        obs, _ = env.reset(seed=args.seed)
+        frames, done = [env.render()], False
+        while not done and len(frames) <= args.max_steps:
+            obs, reward, terminated, truncated, info = env.step(act(obs))
+            frames.append(env.render())
+            score, done = score + reward, terminated or truncated
+    env.close()
+    run = os.path.basename(os.path.dirname(os.path.abspath(path)))
+    result = f"score {score:g}" if is_atari(env_id) else f"distance {info['x_position']:.1f}"
+    caption = f"policy {run}, {len(frames) - 1} steps: {result}"
+    return frames, caption, frames_per_second(env)
+
+
+def play_demo(path, env_id, args):
+    """Trajectory --trajectory of the demo file at path (at most --max-steps steps): (frames, caption, frames per second)."""
+    if is_atari(env_id):
+        return play_atari_demo(path, env_id, args)
+    demos = tm.load_demos(path, env_id)  # checked; worst -> best by true return, as np.argsort(traj_return) ranks them
+    i = np.argsort(np.load(path)["traj_return"], kind="stable")[args.trajectory]
+    demo = demos[args.trajectory]
+    with np.load(path) as f:
+        x_after = f["x_position"][f["traj_ptr"][i] : f["traj_ptr"][i + 1]]  # x after each row's step
+    starts = np.zeros(len(demo.obs), bool)
+    starts[np.cumsum(demo.episode_lengths)[:-1]] = starts[0] = True
+    x = np.where(starts, 0.0, np.roll(x_after, 1))  # x of each row's own state: the previous step's x after
+    env = make_render_env(env_id, args)
+    env.reset(seed=0)
+    model, state = env.unwrapped.model, env.unwrapped.data
+    hidden = model.nq + model.nv - demo.obs.shape[1]  # positions the observation leaves out: x (and Ant's y)
+    frames = []
+    for t in range(min(len(demo.obs), args.max_steps + 1)):
+        state.qpos[:] = np.concatenate([[x[t]], np.zeros(hidden - 1), demo.obs[t, : model.nq - hidden]])
+        state.qvel[:] = demo.obs[t, model.nq - hidden :]
+        mujoco.mj_forward(model, state)
+        frames.append(env.render())
+    env.close()
+    caption = f"demo of checkpoint {demo.checkpoint}: distance {demo.distance:.1f}"
+    return frames, caption, frames_per_second(env)
+
+
+def play_atari_demo(path, env_id, args):
+    """An Atari demo game replayed from its reset seed and actions; a frames-form file's gray frames, 2x."""
+    data, _ = ta.read_demo_arrays(path, env_id)
+    i, ptr = np.argsort(data["episode_return"], kind="stable")[args.trajectory], data["episode_ptr"]
+    caption = f"demo {data['episode_name'][i]}: score {data['episode_return'][i]:g}"
+    if "frames" in data:
+        gray = data["frames"][ptr[i] : ptr[i + 1]][: args.max_steps + 1]
+        return [np.stack([g.repeat(2, 0).repeat(2, 1)] * 3, -1) for g in gray], caption, 15.0
+    env = make_render_env(env_id, args)
+    env.reset(seed=int(data["episode_seed"][i]))
+    frames = [env.render()]
+    for action in data["actions"][ptr[i] : ptr[i + 1]][: args.max_steps]:
+        env.step(int(action))
+        frames.append(env.render())
+    env.close()
+    return frames, caption, frames_per_second(env)
+
+
+# ---- drawing ----
+def captioned(frame, caption):
+    """The frame under a white bar with the caption."""
+    font = ImageFont.load_default(size=max(10, min(frame.shape[1], 480) // 30))
+    bar = Image.new("RGB", (frame.shape[1], int(font.size) + 8), "white")
+    ImageDraw.Draw(bar).text((4, 3), caption, fill="black", font=font)
+    return np.concatenate([np.asarray(bar), frame], 0)
+
+
+def pad_to(image, height, width):
+    return np.pad(image, ((0, height - image.shape[0]), (0, width - image.shape[1]), (0, 0)), constant_values=255)
+
+
+def side_by_side(clips):
+    """Frames of the clips [(frames, caption), ...] side by side, each captioned; a shorter clip holds its last frame."""
+    length = max(len(frames) for frames, _ in clips)
+    height = max(frames[0].shape[0] for frames, _ in clips)
+    panels = [[pad_to(f, height, f.shape[1]) for f in frames] for frames, _ in clips]
+    return [
+        np.concatenate([captioned(p[min(t, len(p) - 1)], c) for p, (_, c) in zip(panels, clips)], 1) for t in range(length)
+    ]
+
+
+def frame_strip(clips, num_frames):
+    """Each clip as a captioned row of num_frames frames at fixed intervals over its length; rows stacked."""
+    rows = []
+    for frames, caption in clips:
+        picks = np.linspace(0, len(frames) - 1, num_frames).round().astype(int)
+        rows.append(captioned(np.concatenate([frames[k] for k in picks], 1), caption))
+    width = max(r.shape[1] for r in rows)
+    return np.concatenate([pad_to(r, r.shape[0], width) for r in rows], 0)
+
+
+def main():
+    args = tyro.cli(Args)
+    try:
+        if not (args.policy or args.demos):
+            raise tm.UserError("nothing to draw: pass --policy runs/RUN/policy.pt and/or --demos demos/<env>.npz")
+        if missing := [p for p in (args.policy, args.demos) if p and not os.path.exists(p)]:
+            raise tm.UserError(f"'{missing[0]}' not found")
+        if args.every < 1 or args.max_steps < 1 or args.strip_frames < 1:
+            raise tm.UserError("--every, --max-steps and --strip-frames must be >= 1")
+        env_ids = {read_env_id(path, policy) for path, policy in ((args.demos, False), (args.policy, True)) if path}
+        if len(env_ids) > 1:
+            raise tm.UserError(f"the demo file and the policy are for different envs: {', '.join(sorted(env_ids))}")
+        env_id = env_ids.pop()
+        clips = [play_demo(args.demos, env_id, args)] if args.demos else []
+        clips += [play_policy(args.policy, env_id, args)] if args.policy else []
+    except (tm.UserError, ta.UserError) as e:
+        sys.exit(f"error: {e}")
+    name = os.path.basename(os.path.dirname(os.path.abspath(args.policy))) if args.policy else None
+    out = args.out or os.path.join("videos", f"{name or os.path.splitext(os.path.basename(args.demos))[0]}.webp")
+    frames = side_by_side([(frames[:: args.every], caption) for frames, caption, _ in clips])
+    tm.save_video(out, frames, clips[0][2] / args.every)
+    print(f"{out}: {len(frames)} frames, {frames[0].shape[1]}x{frames[0].shape[0]}")
+    if args.strip:
+        image = Image.fromarray(frame_strip([(frames, caption) for frames, caption, _ in clips], args.strip_frames))
+        os.makedirs(os.path.dirname(os.path.abspath(args.strip)), exist_ok=True)
+        tm.save_atomic(args.strip, lambda p: image.save(p, "PNG"))
+        print(f"{args.strip}: {image.width}x{image.height}")
+
+
+if __name__ == "__main__":
+    main()
