@@ -292,7 +292,8 @@ def table5(folders):
         print(f"| {method}, paper | " + " | ".join(paper) + " |")
     ran = [c for c in cells if ("T-REX", *c) in trials]
     beats = [c for c in ran if np.mean(trials[("T-REX", *c)]) > best_demo[c]]
-    print(f"\nT-REX beats the best demo in {len(beats)} of the {len(ran)} cells it ran in (paper: 6 of 8)")
+    paper_beats = [c for c, row in PAPER.items() if row[1] > row[0]]  # every cell but Ant stage 2
+    print(f"\nT-REX beats the best demo in {len(beats)} of the {len(ran)} cells it ran in (paper: {len(paper_beats)} of 8)")
 
     def cpu(r):
         return f"{r['cpu_time_s'] / 60:.0f} min" if r and r.get("cpu_time_s") else "—"

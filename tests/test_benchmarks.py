@@ -193,7 +193,7 @@ def test_table5_pools_every_rollout_of_a_cell_and_refuses_mixed_configurations(t
     assert result.returncode == 0, result.stderr
     rows = {line.split(" | ")[0].strip("| "): line for line in result.stdout.splitlines()}
     assert "4.00 (2.24), n=4, 2.0×" in rows["T-REX"] and "1.00 (0.00), n=1, 0.5×" in rows["BCO"]
-    assert "T-REX beats the best demo in 1 of the 1 cells it ran in" in result.stdout
+    assert "T-REX beats the best demo in 1 of the 1 cells it ran in (paper: 7 of 8)" in result.stdout
     assert "| T-REX, paper | 15.13 (4.1×) |" in result.stdout
     # run folders can be given one by one; the demo file's path may differ, its trajectories may not
     other = tmp_path / "other"
