@@ -299,7 +299,7 @@ def learn_reward(obs_flat, train_pairs, val_pairs, writer, seed, snippet_len, st
                 writer.add_scalar(f"reward/val_accuracy_member{k}", val_acc[k], step)
             mean_loss = member_loss.mean().item()
             print(f"\rreward nets step {step:6d}/{steps} loss {mean_loss:.4f} val acc {val_acc.mean():.3f} | "
-                  f"{elapsed_and_left(start_time, step, steps)}", end="")  # fmt: skip
+                  f"{elapsed_and_left(start_time, step, steps)}", end="", flush=True)  # fmt: skip
     print()
     with torch.inference_mode():
         ensemble.member_std.copy_(ensemble(obs_flat).std(1))
