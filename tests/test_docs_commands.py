@@ -1,5 +1,5 @@
 """The documentation cannot go stale: every `python <script> ...` command written in README.md, docs/**/*.md and
-benchmarks/README.md, for the five top-level scripts and benchmarks/*.py, parses with the script's own tyro Args
+benchmarks/README.md, for the top-level scripts (enjoy.py too) and benchmarks/*.py, parses with the script's own tyro Args
 (nothing runs); every `--flag` named in their prose belongs to one of the scripts; every relative link in those pages
 points at a file (and a heading) that exists; and every function linked by name, [`name`](../script.py), is defined
 in that script.
@@ -30,7 +30,7 @@ import types
 import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPTS = ["trex_mujoco.py", "trex_atari.py", "gen_demos_ppo.py", "gail.py", "bco.py"] + sorted(
+SCRIPTS = ["trex_mujoco.py", "trex_atari.py", "gen_demos_ppo.py", "gail.py", "bco.py", "enjoy.py"] + sorted(
     os.path.relpath(p, REPO) for p in glob.glob(os.path.join(REPO, "benchmarks", "*.py"))
 )
 PAGES = sorted(
