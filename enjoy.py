@@ -12,12 +12,13 @@ its reset seed and actions (a frames-form file only has the 84x84 gray frames, d
 headless with MUJOCO_GL=egl, the default here on Linux.
 """
 
+import functools
 import json
 import os
 import sys
 from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Optional
+from typing import Callable, NamedTuple, Optional
 
 import gymnasium as gym
 import mujoco
@@ -29,6 +30,10 @@ from PIL import Image, ImageDraw, ImageFont
 import bco
 import trex_atari as ta
 import trex_mujoco as tm
+
+# Atari steps per second of real time: 4 of the console's 60 frames/s a step (MaxAndSkip; ale-py's render_fps says 30).
+# MuJoCo's render_fps is already 1 / (its step's dt).
+ATARI_FPS = 60 / 4
 
 
 @dataclass
@@ -52,6 +57,8 @@ class Args:
     """MuJoCo frame height"""
     out: Optional[str] = None
     """the animated WebP (None: videos/<policy run or demo file name>.webp)"""
+    video: bool = True
+    """write the animated WebP (--no-video: the strip only, which draws just its frames)"""
     strip: Optional[str] = None
     """also a PNG strip of --strip-frames frames at fixed intervals (None: no strip)"""
     strip_frames: int = 6
@@ -63,12 +70,6 @@ def make_render_env(env_id, args):
         return ta.make_env(env_id, training=False, render_mode="rgb_array")()
     size = {"width": args.width, "height": args.height, "camera_name": "track"}  # the side camera that follows the body
     return gym.make(env_id, render_mode="rgb_array", **size, **tm.ENV_KWARGS.get(env_id, {}))
-
-
-def frames_per_second(env):
-    """Steps per second of real time: MuJoCo's render_fps is 1 / (its step's dt); an Atari step is 4 of the console's 60
-    frames/s (MaxAndSkip; ale-py's render_fps says 30 for every game)."""
-    return 60 / 4 if is_atari(env.spec.id) else env.metadata["render_fps"]
 
 
 def is_atari(env_id):
@@ -114,27 +115,51 @@ def read_env_id(path, policy):
         ) from None
 
 
+class Clip(NamedTuple):
+    """One episode to draw: frame(t) is the picture of its state t, for t in range(length) (the reset state, then one per
+    step); MuJoCo draws a state only when it is asked for."""
+
+    frame: Callable[[int], np.ndarray]
+    length: int
+    caption: str
+    fps: float
+
+
+def mujoco_clip(env, states, caption):
+    """A Clip of MuJoCo states [(qpos, qvel), ...], each drawn by setting it in env."""
+    model, data = env.unwrapped.model, env.unwrapped.data
+
+    @functools.lru_cache(maxsize=4)
+    def frame(t):
+        data.qpos[:], data.qvel[:] = states[t]
+        mujoco.mj_forward(model, data)
+        return env.render()
+
+    return Clip(frame, len(states), caption, env.metadata["render_fps"])
+
+
 def play_policy(path, env_id, args):
-    """One episode of the policy at path (at most --max-steps steps): (frames, caption, frames per second)."""
+    """A Clip of one episode of the policy at path (at most --max-steps steps)."""
     state = torch.load(path, map_location="cpu", weights_only=False)
-    env = make_render_env(env_id, args)
+    env, atari = make_render_env(env_id, args), is_atari(env_id)
     act, score = policy_actor(state, env), 0.0
+    record = env.render if atari else lambda: (env.unwrapped.data.qpos.copy(), env.unwrapped.data.qvel.copy())
     with torch.inference_mode():
         obs, _ = env.reset(seed=args.seed)
-        frames, done = [env.render()], False
-        while not done and len(frames) <= args.max_steps:
+        steps, done = [record()], False
+        while not done and len(steps) <= args.max_steps:
             obs, reward, terminated, truncated, info = env.step(act(obs))
-            frames.append(env.render())
+            steps.append(record())
             score, done = score + reward, terminated or truncated
-    env.close()
     run = os.path.basename(os.path.dirname(os.path.abspath(path)))
-    result = f"score {score:g}" if is_atari(env_id) else f"distance {info['x_position']:.1f}"
-    caption = f"policy {run}, {len(frames) - 1} steps: {result}"
-    return frames, caption, frames_per_second(env)
+    caption = f"policy {run}, {len(steps) - 1} steps: " + (
+        f"score {score:g}" if atari else f"distance {info['x_position']:.1f}"
+    )
+    return Clip(steps.__getitem__, len(steps), caption, ATARI_FPS) if atari else mujoco_clip(env, steps, caption)
 
 
 def play_demo(path, env_id, args):
-    """Trajectory --trajectory of the demo file at path (at most --max-steps steps): (frames, caption, frames per second)."""
+    """A Clip of trajectory --trajectory of the demo file at path (at most --max-steps steps)."""
     if is_atari(env_id):
         return play_atari_demo(path, env_id, args)
     demos = tm.load_demos(path, env_id)  # checked; worst -> best by true return, as np.argsort(traj_return) ranks them
@@ -147,35 +172,31 @@ def play_demo(path, env_id, args):
     x = np.where(starts, 0.0, np.roll(x_after, 1))  # x of each row's own state: the previous step's x after
     env = make_render_env(env_id, args)
     env.reset(seed=0)
-    model, state = env.unwrapped.model, env.unwrapped.data
-    hidden = model.nq + model.nv - demo.obs.shape[1]  # positions the observation leaves out: x (and Ant's y)
-    frames = []
-    for t in range(min(len(demo.obs), args.max_steps + 1)):
-        state.qpos[:] = np.concatenate([[x[t]], np.zeros(hidden - 1), demo.obs[t, : model.nq - hidden]])
-        state.qvel[:] = demo.obs[t, model.nq - hidden :]
-        mujoco.mj_forward(model, state)
-        frames.append(env.render())
-    env.close()
-    caption = f"demo of checkpoint {demo.checkpoint}: distance {demo.distance:.1f}"
-    return frames, caption, frames_per_second(env)
+    nq = env.unwrapped.model.nq
+    hidden = nq + env.unwrapped.model.nv - demo.obs.shape[1]  # positions the observation leaves out: x (and Ant's y)
+    states = [
+        (np.concatenate([[x[t]], np.zeros(hidden - 1), demo.obs[t, : nq - hidden]]), demo.obs[t, nq - hidden :])
+        for t in range(min(len(demo.obs), args.max_steps + 1))
+    ]
+    return mujoco_clip(env, states, f"demo of checkpoint {demo.checkpoint}: distance {demo.distance:.1f}")
 
 
 def play_atari_demo(path, env_id, args):
-    """An Atari demo game replayed from its reset seed and actions; a frames-form file's gray frames, 2x."""
+    """A Clip of an Atari demo game replayed from its reset seed and actions; a frames-form file's gray frames, 2x."""
     data, _ = ta.read_demo_arrays(path, env_id)
     i, ptr = np.argsort(data["episode_return"], kind="stable")[args.trajectory], data["episode_ptr"]
     caption = f"demo {data['episode_name'][i]}: score {data['episode_return'][i]:g}"
     if "frames" in data:
         gray = data["frames"][ptr[i] : ptr[i + 1]][: args.max_steps + 1]
-        return [np.stack([g.repeat(2, 0).repeat(2, 1)] * 3, -1) for g in gray], caption, 15.0
-    env = make_render_env(env_id, args)
-    env.reset(seed=int(data["episode_seed"][i]))
-    frames = [env.render()]
-    for action in data["actions"][ptr[i] : ptr[i + 1]][: args.max_steps]:
-        env.step(int(action))
-        frames.append(env.render())
-    env.close()
-    return frames, caption, frames_per_second(env)
+        frames = [np.stack([g.repeat(2, 0).repeat(2, 1)] * 3, -1) for g in gray]
+    else:
+        env = make_render_env(env_id, args)
+        env.reset(seed=int(data["episode_seed"][i]))
+        frames = [env.render()]
+        for action in data["actions"][ptr[i] : ptr[i + 1]][: args.max_steps]:
+            env.step(int(action))
+            frames.append(env.render())
+    return Clip(frames.__getitem__, len(frames), caption, ATARI_FPS)
 
 
 # ---- drawing ----
@@ -191,22 +212,24 @@ def pad_to(image, height, width):
     return np.pad(image, ((0, height - image.shape[0]), (0, width - image.shape[1]), (0, 0)), constant_values=255)
 
 
-def side_by_side(clips):
-    """Frames of the clips [(frames, caption), ...] side by side, each captioned; a shorter clip holds its last frame."""
-    length = max(len(frames) for frames, _ in clips)
-    height = max(frames[0].shape[0] for frames, _ in clips)
-    panels = [[pad_to(f, height, f.shape[1]) for f in frames] for frames, _ in clips]
-    return [
-        np.concatenate([captioned(p[min(t, len(p) - 1)], c) for p, (_, c) in zip(panels, clips)], 1) for t in range(length)
-    ]
+def side_by_side(clips, every):
+    """Every every-th state of the clips, side by side, each captioned; a shorter clip holds its last frame."""
+    pictures = []
+    for t in range(0, max(clip.length for clip in clips), every):
+        frames = [clip.frame(min(t, clip.length - 1)) for clip in clips]
+        height = max(f.shape[0] for f in frames)
+        pictures.append(
+            np.concatenate([captioned(pad_to(f, height, f.shape[1]), c.caption) for f, c in zip(frames, clips)], 1)
+        )
+    return pictures
 
 
 def frame_strip(clips, num_frames):
     """Each clip as a captioned row of num_frames frames at fixed intervals over its length; rows stacked."""
     rows = []
-    for frames, caption in clips:
-        picks = np.linspace(0, len(frames) - 1, num_frames).round().astype(int)
-        rows.append(captioned(np.concatenate([frames[k] for k in picks], 1), caption))
+    for clip in clips:
+        picks = np.linspace(0, clip.length - 1, num_frames).round().astype(int)
+        rows.append(captioned(np.concatenate([clip.frame(k) for k in picks], 1), clip.caption))
     width = max(r.shape[1] for r in rows)
     return np.concatenate([pad_to(r, r.shape[0], width) for r in rows], 0)
 
@@ -228,13 +251,14 @@ def main():
         clips += [play_policy(args.policy, env_id, args)] if args.policy else []
     except (tm.UserError, ta.UserError) as e:
         sys.exit(f"error: {e}")
-    name = os.path.basename(os.path.dirname(os.path.abspath(args.policy))) if args.policy else None
-    out = args.out or os.path.join("videos", f"{name or os.path.splitext(os.path.basename(args.demos))[0]}.webp")
-    frames = side_by_side([(frames[:: args.every], caption) for frames, caption, _ in clips])
-    tm.save_video(out, frames, clips[0][2] / args.every)
-    print(f"{out}: {len(frames)} frames, {frames[0].shape[1]}x{frames[0].shape[0]}")
+    if args.video:
+        name = os.path.basename(os.path.dirname(os.path.abspath(args.policy))) if args.policy else None
+        out = args.out or os.path.join("videos", f"{name or os.path.splitext(os.path.basename(args.demos))[0]}.webp")
+        frames = side_by_side(clips, args.every)
+        tm.save_video(out, frames, clips[0].fps / args.every)
+        print(f"{out}: {len(frames)} frames, {frames[0].shape[1]}x{frames[0].shape[0]}")
     if args.strip:
-        image = Image.fromarray(frame_strip([(frames, caption) for frames, caption, _ in clips], args.strip_frames))
+        image = Image.fromarray(frame_strip(clips, args.strip_frames))
         os.makedirs(os.path.dirname(os.path.abspath(args.strip)), exist_ok=True)
         tm.save_atomic(args.strip, lambda p: image.save(p, "PNG"))
         print(f"{args.strip}: {image.width}x{image.height}")
