@@ -236,6 +236,7 @@ def frame_strip(clips, num_frames):
 
 def main():
     args = tyro.cli(Args)
+    tm.silence_settotalmass_warning()
     try:
         if not (args.policy or args.demos):
             raise tm.UserError("nothing to draw: pass --policy runs/RUN/policy.pt and/or --demos demos/<env>.npz")

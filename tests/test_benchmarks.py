@@ -545,3 +545,23 @@ def test_demo_gait_finds_a_flipped_stage_best_demo_and_fails_the_rule(tmp_path):
     assert flipped["stages"][0]["cos_tilt"] == -1.0 and not flipped["stages"][0]["upright"]
     assert not flipped["rule"]["best_demo_of_every_stage_upright"] and not flipped["rule"]["passes"]
     assert flipped["rule"]["upright_share"] == 40 / 41 and flipped["demos_sha256"] != ok["demos_sha256"]
+
+
+def test_policy_visualization_draws_a_strip_per_stage_demo_policy_and_other_demo(tmp_path):
+    from PIL import Image
+
+    import trex_mujoco as tm
+
+    policy = tmp_path / "untrained" / "policy.pt"
+    policy.parent.mkdir()
+    tm.save_policy(str(policy), tm.Agent(11, 3), tm.RunningMeanStd((11,)), "Hopper-v5")
+    hopper = os.path.join(REPO, "demos", "Hopper-v5.npz")
+    size = ["--width", "64", "--height", "48", "--frames", "3"]
+    args = ["--env", "Hopper-v5", "--policies", str(policy), "--other-demos", hopper, "--other-trajectory", "0", *size]
+    result = run_script("benchmarks/policy_visualization.py", *args, "--out", "fig.png", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    # 3 stages' best demos, stage 1's policy, the other file's worst demo; each a caption bar of 18 px over 48 px frames
+    assert Image.open(tmp_path / "fig.png").size == (3 * 64, 5 * (18 + 48))
+    result = run_script("benchmarks/policy_visualization.py", "--policies", str(policy), cwd=tmp_path)  # HalfCheetah's
+    assert result.returncode == 1 and result.stderr.strip().endswith("is not a HalfCheetah-v5 policy")
+    assert not (tmp_path / "policy_visualization.png").exists()
