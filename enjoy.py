@@ -44,7 +44,8 @@ class Args:
     demos: Optional[str] = None
     """a demo file of gen_demos_ppo.py"""
     trajectory: int = -1
-    """which trajectory of --demos, by rank of true return: 0 the worst, -1 the best (stage k's best demo: its size - 1)"""
+    """which trajectory of --demos, by rank of true return: 0 the worst, -1 the best (MuJoCo: stage k's best demo is its
+    size - 1; Atari: the demos first, then the extrapolation set, so the best demo is 11 of 12)"""
     seed: int = 1
     """env reset seed and action-sampling seed of the policy's episode"""
     max_steps: int = 1000
@@ -184,7 +185,9 @@ def play_demo(path, env_id, args):
 def play_atari_demo(path, env_id, args):
     """A Clip of an Atari demo game replayed from its reset seed and actions; a frames-form file's gray frames, 2x."""
     data, _ = ta.read_demo_arrays(path, env_id)
-    i, ptr = np.argsort(data["episode_return"], kind="stable")[args.trajectory], data["episode_ptr"]
+    extrapolation = data.get("episode_extrapolation", np.zeros(len(data["episode_return"]), bool))
+    order = np.lexsort((data["episode_return"], extrapolation))  # as trex_atari.load_demos: the demos, then the held out
+    i, ptr = order[args.trajectory], data["episode_ptr"]
     caption = f"demo {data['episode_name'][i]}: score {data['episode_return'][i]:g}"
     if "frames" in data:
         gray = data["frames"][ptr[i] : ptr[i + 1]][: args.max_steps + 1]
