@@ -62,3 +62,23 @@ def test_bad_input_gives_one_clear_line(case, tmp_path, hopper_policy):
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert result.returncode == 1 and len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], lines
     assert not (tmp_path / "videos").exists()
+
+
+def test_an_atari_policy_beside_a_replayed_demo_game(tmp_path):
+    from types import SimpleNamespace
+
+    import gymnasium as gym
+    import torch
+
+    import trex_atari as ta
+
+    path = tmp_path / "runs" / "untrained" / "policy.pt"
+    path.parent.mkdir(parents=True)
+    agent = ta.Agent(SimpleNamespace(single_action_space=gym.spaces.Discrete(4)))
+    torch.save({"env": "BreakoutNoFrameskip-v4", "agent": agent.state_dict(), "obs_rms": None}, path)
+    demos = os.path.join(REPO, "demos", "BreakoutNoFrameskip-v4.npz")
+    args = ["--policy", str(path), "--demos", demos, "--trajectory", "11", "--max-steps", "4", "--strip-frames", "2"]
+    result = run_main("enjoy.py", *args, "--strip", "atari.png", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert Image.open(tmp_path / "atari.png").size == (2 * 160, 2 * (18 + 210))  # the colour screen, demo above policy
+    assert Image.open(tmp_path / "videos" / "untrained.webp").size == (2 * 160, 18 + 210)
