@@ -179,7 +179,9 @@ def play_demo(path, env_id, args):
         (np.concatenate([[x[t]], np.zeros(hidden - 1), demo.obs[t, : nq - hidden]]), demo.obs[t, nq - hidden :])
         for t in range(min(len(demo.obs), args.max_steps + 1))
     ]
-    return mujoco_clip(env, states, f"demo of checkpoint {demo.checkpoint}: distance {demo.distance:.1f}")
+    whole = len(states) == len(demo.obs)  # all drawn: the file's distance, else the x of the last state drawn
+    steps, distance = (len(demo.obs), demo.distance) if whole else (len(states) - 1, x[len(states) - 1])
+    return mujoco_clip(env, states, f"demo of checkpoint {demo.checkpoint}, {steps} steps: distance {distance:.1f}")
 
 
 def play_atari_demo(path, env_id, args):
