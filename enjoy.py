@@ -67,14 +67,10 @@ class Args:
 
 
 def make_render_env(env_id, args):
-    if is_atari(env_id):
+    if bco.is_atari(env_id):
         return ta.make_env(env_id, training=False, render_mode="rgb_array")()
     size = {"width": args.width, "height": args.height, "camera_name": "track"}  # the side camera that follows the body
     return gym.make(env_id, render_mode="rgb_array", **size, **tm.ENV_KWARGS.get(env_id, {}))
-
-
-def is_atari(env_id):
-    return "ale_py" in str(gym.spec(env_id).entry_point)
 
 
 def policy_actor(state, env):
@@ -103,17 +99,24 @@ def policy_actor(state, env):
     return act
 
 
-def read_env_id(path, policy):
-    """The env a saved policy or a demo file was made for."""
+def load_policy(path):
+    """A saved policy: its dict (env id, agent weights, observation statistics)."""
     try:
-        if policy:
-            return torch.load(path, map_location="cpu", weights_only=False)["env"]
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise tm.UserError(f"cannot read '{path}' as a saved policy ({type(e).__name__})") from None
+    if not isinstance(state, dict) or "env" not in state or "agent" not in state:
+        raise tm.UserError(f"cannot read '{path}' as a saved policy (no env and agent weights in it)")
+    return state
+
+
+def demo_env_id(path):
+    """The env a demo file was made for."""
+    try:
         with np.load(path, allow_pickle=False) as f:
             return json.loads(str(f["meta"]))["env_id"]
     except Exception as e:
-        raise tm.UserError(
-            f"cannot read '{path}' as a {'saved policy' if policy else 'demo file'} ({type(e).__name__})"
-        ) from None
+        raise tm.UserError(f"cannot read '{path}' as a demo file ({type(e).__name__})") from None
 
 
 class Clip(NamedTuple):
@@ -139,10 +142,10 @@ def mujoco_clip(env, states, caption):
     return Clip(frame, len(states), caption, env.metadata["render_fps"])
 
 
-def play_policy(path, env_id, args):
-    """A Clip of one episode of the policy at path (at most --max-steps steps)."""
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    env, atari = make_render_env(env_id, args), is_atari(env_id)
+def play_policy(path, state, args):
+    """A Clip of one episode of the saved policy state, read from path (at most --max-steps steps)."""
+    env_id = state["env"]
+    env, atari = make_render_env(env_id, args), bco.is_atari(env_id)
     act, score = policy_actor(state, env), 0.0
     record = env.render if atari else lambda: (env.unwrapped.data.qpos.copy(), env.unwrapped.data.qvel.copy())
     with torch.inference_mode():
@@ -161,12 +164,11 @@ def play_policy(path, env_id, args):
 
 def play_demo(path, env_id, args):
     """A Clip of trajectory --trajectory of the demo file at path (at most --max-steps steps)."""
-    if is_atari(env_id):
+    if bco.is_atari(env_id):
         return play_atari_demo(path, env_id, args)
-    demos = tm.load_demos(path, env_id)  # checked; worst -> best by true return, as np.argsort(traj_return) ranks them
-    i = np.argsort(np.load(path)["traj_return"], kind="stable")[args.trajectory]
-    demo = demos[args.trajectory]
+    demo = tm.load_demos(path, env_id)[args.trajectory]  # checked; worst -> best by true return, as argsort ranks them
     with np.load(path) as f:
+        i = np.argsort(f["traj_return"], kind="stable")[args.trajectory]
         x_after = f["x_position"][f["traj_ptr"][i] : f["traj_ptr"][i + 1]]  # x after each row's step
     starts = np.zeros(len(demo.obs), bool)
     starts[np.cumsum(demo.episode_lengths)[:-1]] = starts[0] = True
@@ -249,12 +251,13 @@ def main():
             raise tm.UserError(f"'{missing[0]}' not found")
         if args.every < 1 or args.max_steps < 1 or args.strip_frames < 1:
             raise tm.UserError("--every, --max-steps and --strip-frames must be >= 1")
-        env_ids = {read_env_id(path, policy) for path, policy in ((args.demos, False), (args.policy, True)) if path}
+        policy = load_policy(args.policy) if args.policy else None
+        env_ids = {policy["env"]} if policy else set()
+        env_ids |= {demo_env_id(args.demos)} if args.demos else set()
         if len(env_ids) > 1:
             raise tm.UserError(f"the demo file and the policy are for different envs: {', '.join(sorted(env_ids))}")
-        env_id = env_ids.pop()
-        clips = [play_demo(args.demos, env_id, args)] if args.demos else []
-        clips += [play_policy(args.policy, env_id, args)] if args.policy else []
+        clips = [play_demo(args.demos, env_ids.pop(), args)] if args.demos else []
+        clips += [play_policy(args.policy, policy, args)] if policy else []
     except (tm.UserError, ta.UserError) as e:
         sys.exit(f"error: {e}")
     if args.video:

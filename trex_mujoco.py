@@ -838,7 +838,8 @@ def load_demos(path, env_id):
         with np.load(path, allow_pickle=False) as f:
             if missing := [k for k in DEMO_KEYS if k not in f.files]:
                 raise UserError(f"'{path}' is not a demo file (missing {', '.join(missing)}); make one with: {make}")
-            data = {k: f[k] for k in DEMO_KEYS if k != "meta"}
+            data = {k: f[k] for k in ("obs", "rewards", "traj_ptr", "episode_ptr", "traj_checkpoint", "traj_return")}
+            data["traj_distance"] = f["traj_distance"]
             meta = json.loads(str(f["meta"]))
     except UserError:
         raise

@@ -54,13 +54,14 @@ def main():
     draw = enjoy.Args(width=args.width, height=args.height)
     rows = []
     try:
-        if wrong := [p for p in args.policies if enjoy.read_env_id(p, policy=True) != args.env]:
+        policies = [enjoy.load_policy(path) for path in args.policies]
+        if wrong := [path for path, state in zip(args.policies, policies) if state["env"] != args.env]:
             raise tm.UserError(f"'{wrong[0]}' is not a {args.env} policy")
         for k, size in enumerate(stages, 1):
             clip = enjoy.play_demo(demos, args.env, replace(draw, trajectory=size - 1))
             rows.append(clip._replace(caption=f"stage {k}, best demo ({clip.caption.removeprefix('demo of ')})"))
             if k <= len(args.policies):
-                clip = enjoy.play_policy(args.policies[k - 1], args.env, draw)
+                clip = enjoy.play_policy(args.policies[k - 1], policies[k - 1], draw)
                 rows.append(clip._replace(caption=f"stage {k}, T-REX policy ({clip.caption.split(': ', 1)[1]})"))
         if args.other_demos:
             clip = enjoy.play_demo(args.other_demos, args.env, replace(draw, trajectory=args.other_trajectory))

@@ -383,6 +383,7 @@ def test_shipped_demo_files_are_small_and_self_describing():
         "zero_demos",
         "negative_reward_steps",
         "short_run",
+        "nonfinite",
     ],
 )
 def test_bad_input_gives_one_clear_line(case, tmp_path):
@@ -398,7 +399,13 @@ def test_bad_input_gives_one_clear_line(case, tmp_path):
         **{k: np.zeros(1) for k in tm.DEMO_KEYS if k != "meta"},
         meta=np.asarray(json.dumps({"env_id": "Ant-v5", "env_kwargs": {}})),
     )
+    if case == "nonfinite":  # the shipped Hopper demos with NaN observations
+        with np.load(SHIPPED["Hopper-v5"]) as f:
+            arrays = {k: f[k] for k in f.files}
+        arrays["obs"][5:50] = np.nan
+        np.savez(tmp_path / "nan.npz", **arrays)
     args, expected = {
+        "nonfinite": (["--env", "Hopper-v5", "--demos", str(tmp_path / "nan.npz"), "--reward-only"], "NaN or inf) in obs;"),
         "missing": (["--demos", str(tmp_path / "nope.npz")], "python gen_demos_ppo.py --env HalfCheetah-v5"),
         "other_env": (["--env", "Hopper-v5", "--demos", SHIPPED["HalfCheetah-v5"]], "made for HalfCheetah-v5"),
         "other_env_options": (["--env", "Ant-v5", "--demos", str(with_contact_forces)], "made with env options {}"),
