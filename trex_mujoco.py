@@ -9,6 +9,7 @@ The numbers are the paper's (§5.1, App. B) where it gives them and the authors'
 docs/paper_vs_code.md lists every place where the two differ and which one this script follows.
 """
 
+import inspect
 import json
 import os
 import random
@@ -27,6 +28,7 @@ import torch.nn.functional as F
 import torch.optim as optim
 import tyro
 from gymnasium.envs.mujoco import MujocoEnv
+from gymnasium.envs.registration import load_env_creator
 from PIL import Image
 from torch.utils.tensorboard import SummaryWriter
 
@@ -88,6 +90,10 @@ class Args:
     """members over their running std, clipped to +-10, then the released code's last member / K, or their mean"""
     ctrl_cost: float = 0.1
     """control penalty weight c in r_hat - c*sum(a^2) (the authors' code: 0.1 in every env)"""
+    centre_reward: bool = False
+    """also subtract each member's running mean before its std (D-REX's normalisation; the authors' code: off)"""
+    fixed_horizon: bool = False
+    """PPO trains with terminate_when_unhealthy=False (Hopper, Ant): every episode 1,000 steps; evaluation keeps it"""
 
     # PPO on the learned reward (paper §5.1: Baselines defaults, equal to CleanRL ppo_continuous_action's)
     total_timesteps: int = 1_000_000
@@ -129,13 +135,16 @@ class Args:
     """save the first evaluation episode as an animated WebP in videos/<run_name>/"""
 
 
-def make_env(env_id, render_mode=None):
+def make_env(env_id, render_mode=None, fixed_horizon=False):
     # no ClipAction wrapper: the script clips actions itself, so that the demo files see the action the env applied
     # video: the model's camera "track" follows the body from the side (Gymnasium's default camera stays where it starts)
     video = {"render_mode": render_mode, "camera_name": "track"} if render_mode else {}
+    # --fixed-horizon: an env that ends an episode when the robot falls goes on to the time limit (HalfCheetah never ends)
+    ends_on_fall = "terminate_when_unhealthy" in inspect.signature(load_env_creator(gym.spec(env_id).entry_point)).parameters
+    horizon = {"terminate_when_unhealthy": False} if fixed_horizon and ends_on_fall else {}
 
     def thunk():
-        return gym.make(env_id, **video, **ENV_KWARGS.get(env_id, {}))
+        return gym.make(env_id, **video, **horizon, **ENV_KWARGS.get(env_id, {}))
 
     return thunk
 
@@ -441,12 +450,13 @@ class Agent(nn.Module):
 
 
 class LearnedReward:
-    """The reward PPO optimises (paper §5.1): each member's r_k(s_{t+1}) over the running std of its RL-time outputs,
-    clipped to +-10, combined as --rl-reward says, minus the control penalty c * sum(a^2) of the raw action. Scores a
-    whole rollout in one pass; the running statistics still move in step order, as the authors' wrapper did."""
+    """The reward PPO optimises (paper §5.1): each member's r_k(s_{t+1}) (less its running mean with --centre-reward)
+    over the running std of its RL-time outputs, clipped to +-10, combined as --rl-reward says, minus the control penalty
+    c * sum(a^2) of the raw action. Scores a whole rollout in one pass; the running statistics still move in step order,
+    as the authors' wrapper did."""
 
-    def __init__(self, ensemble, rl_reward, ctrl_cost):
-        self.ensemble, self.rl_reward, self.ctrl_cost = ensemble, rl_reward, ctrl_cost
+    def __init__(self, ensemble, rl_reward, ctrl_cost, centre=False):
+        self.ensemble, self.rl_reward, self.ctrl_cost, self.centre = ensemble, rl_reward, ctrl_cost, centre
         self.member_rms = RunningMeanStd((len(ensemble.member_std),))
 
     def __call__(self, next_obs, actions):
@@ -457,7 +467,8 @@ class LearnedReward:
         normalised = np.empty_like(member_r)
         for t in range(len(member_r)):
             self.member_rms.update(member_r[t])
-            normalised[t] = np.clip(member_r[t] / np.sqrt(self.member_rms.var + 1e-8), -10.0, 10.0)
+            centred = member_r[t] - self.member_rms.mean if self.centre else member_r[t]
+            normalised[t] = np.clip(centred / np.sqrt(self.member_rms.var + 1e-8), -10.0, 10.0)
         # the released code summed the members but returned only the last one / K
         r = normalised.mean(-1) if self.rl_reward == "running_std" else normalised[..., -1] / member_r.shape[-1]
         return r - self.ctrl_cost * np.square(actions).sum(-1)
@@ -506,7 +517,9 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     autoreset = gym.vector.AutoresetMode.SAME_STEP  # Baselines: s_{t+1} of a last step is final_obs, reset in the step
-    envs = gym.vector.SyncVectorEnv([make_env(args.env) for _ in range(args.num_envs)], autoreset_mode=autoreset)
+    envs = gym.vector.SyncVectorEnv(
+        [make_env(args.env, fixed_horizon=args.fixed_horizon) for _ in range(args.num_envs)], autoreset_mode=autoreset
+    )  # T-REX: --fixed-horizon
     low, high = envs.single_action_space.low, envs.single_action_space.high
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
@@ -514,7 +527,7 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
     agent = Agent(obs_dim, act_dim)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)  # speed: one call
     obs_rms, return_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())  # Baselines: VecNormalize
-    learned_reward = LearnedReward(ensemble, args.rl_reward, args.ctrl_cost)  # T-REX
+    learned_reward = LearnedReward(ensemble, args.rl_reward, args.ctrl_cost, args.centre_reward)  # T-REX
     state = {"agent": agent, "optimizer": optimizer, "obs_rms": obs_rms, "return_rms": return_rms}  # resume:
     state["member_rms"] = learned_reward.member_rms
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")

@@ -1,7 +1,8 @@
 """The constant in a learned MuJoCo reward that PPO sees: the mean r_hat per state (the mean of the std-normalised
 members, without the control penalty) on the states of a uniform-random policy, where PPO starts, beside the worst
 and the best training demo. On an env that ends an episode when the robot falls (Hopper, Ant), its sign decides
-whether living pays. Eq. 3 leaves r_hat + c free on snippets of equal length; this measures where c landed.
+whether living pays. Eq. 3 leaves r_hat + c free on snippets of equal length; this measures where c landed, and
+what trex_mujoco.py's --centre-reward and --fixed-horizon make of it (see offsets()).
 
     python benchmarks/reward_offset.py runs/Hopper-v5__trex__s1__gt__1/reward_model.pt --env Hopper-v5 --seed 1
 """
@@ -37,27 +38,42 @@ class Args:
     """random-policy states"""
 
 
-def random_policy_states(env_id, steps, seed):
-    """States reached by a uniform-random policy, episode after episode."""
-    env = tm.make_env(env_id)()
+def policy_states(env_id, steps, seed, policy="random", fixed_horizon=False):
+    """States reached by a uniform-random or a zero-action policy, episode after episode, with whether each is healthy
+    (the env's is_healthy; always True for an env without it)."""
+    env = tm.make_env(env_id, fixed_horizon=fixed_horizon)()
     env.action_space.seed(seed)
-    states, (obs, _) = [], env.reset(seed=seed)
+    states, healthy, (obs, _) = [], [], env.reset(seed=seed)
     while len(states) < steps:
-        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        action = env.action_space.sample() if policy == "random" else np.zeros(env.action_space.shape)
+        obs, _, terminated, truncated, _ = env.step(action)
         states.append(obs)
+        healthy.append(getattr(env.unwrapped, "is_healthy", True))
         if terminated or truncated:
             obs, _ = env.reset()
     env.close()
-    return np.asarray(states, np.float32)
+    return np.asarray(states, np.float32), np.asarray(healthy)
 
 
 def offsets(ensemble, train_demos, env_id, steps, seed):
-    random_states = random_policy_states(env_id, steps, seed * 1000 + tm.EVAL_SEED_OFFSET)
-    return {
+    """Mean r_hat per state on each state set. With the env's termination, living pays where it is > 0 (the random and
+    zero-action rows: where PPO starts, and standing still); --centre-reward pays what is above the policy's own mean;
+    with --fixed-horizon every episode is as long, so only differences count: the fallen states (a random policy's past
+    the point where the env would have ended the episode) against the upright ones."""
+    env_seed = seed * 1000 + tm.EVAL_SEED_OFFSET
+    random_states, _ = policy_states(env_id, steps, env_seed)
+    still_states, _ = policy_states(env_id, steps, env_seed, policy="zero")
+    horizon_states, healthy = policy_states(env_id, steps, env_seed, fixed_horizon=True)
+    result = {
         "mean_reward_per_state_random": float(tm.normalised_reward(ensemble, random_states).mean()),
+        "mean_reward_per_state_zero_action": float(tm.normalised_reward(ensemble, still_states).mean()),
         "mean_reward_per_state_worst_demo": float(tm.normalised_reward(ensemble, train_demos[0].obs).mean()),
         "mean_reward_per_state_best_demo": float(tm.normalised_reward(ensemble, train_demos[-1].obs).mean()),
+        "fallen_share_fixed_horizon_random": float(1 - healthy.mean()),
     }
+    if not healthy.all():
+        result["mean_reward_per_state_fallen"] = float(tm.normalised_reward(ensemble, horizon_states[~healthy]).mean())
+    return result
 
 
 def main():

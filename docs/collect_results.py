@@ -243,7 +243,7 @@ def require_one_config(configs, key, name, config, group, advice, missing_differ
 def table5(folders):
     """Paper Table 5 from results.json files alone: per cell, the mean (std) forward distance over every evaluation
     rollout of every run (paper: 5 PPO runs x 5 rollouts), with the number of trials, beside the paper's numbers."""
-    trials = {}  # (method, env, stage) -> distances
+    trials, run_means = {}, {}  # (method, env, stage) -> distances, and each run's mean distance
     best_demo, configs = {}, {}
     ensembles, trex_runs = {}, {}  # (env, stage, ranking, reward run) -> its PPO runs; run name -> results
     for run_dir in run_folders(folders):
@@ -259,6 +259,7 @@ def table5(folders):
         if method is None:
             continue  # noisy rankings belong to the noise study
         trials.setdefault((method, r["env"], r["stage"]), []).extend(r["policy"]["distances"])
+        run_means.setdefault((method, r["env"], r["stage"]), []).append(np.mean(r["policy"]["distances"]))
         first_demo = best_demo.setdefault((r["env"], r["stage"]), r["demos"]["best_distance"])
         if r["demos"]["best_distance"] != first_demo:
             sys.exit(
@@ -294,6 +295,12 @@ def table5(folders):
     beats = [c for c in ran if np.mean(trials[("T-REX", *c)]) > best_demo[c]]
     paper_beats = [c for c, row in PAPER.items() if row[1] > row[0]]  # every cell but Ant stage 2
     print(f"\nT-REX beats the best demo in {len(beats)} of the {len(ran)} cells it ran in (paper: {len(paper_beats)} of 8)")
+    below = [
+        f"{env} stage {stage}{m[5:]} {sum(d < best_demo[(env, stage)] for d in runs)} of {len(runs)}"
+        for (m, env, stage), runs in sorted(run_means.items(), key=lambda item: item[0][1:])
+        if "T-REX" in m
+    ]
+    print("T-REX runs whose mean distance is below the best demo's (they stand still or fall): " + "; ".join(below))
 
     def cpu(r):
         return f"{r['cpu_time_s'] / 60:.0f} min" if r and r.get("cpu_time_s") else "—"

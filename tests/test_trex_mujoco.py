@@ -236,6 +236,23 @@ def test_running_std_rewards_follow_the_authors_wrapper():
     np.testing.assert_allclose(authors, normalised[:, -1] / 2, rtol=1e-6)  # the released code: the last member / K
 
 
+def test_centred_reward_follows_drex_normalisation():
+    """--centre-reward: (r_k - running mean_k) / running std_k, clipped (D-REX's VecTFPreferenceRewardNormalizedV2)."""
+    ensemble = _ensemble_with_std([1.0, 1.0])
+    rng = np.random.default_rng(3)
+    obs, action = rng.normal(2.0, 1.0, size=(30, 1, 3)).astype(np.float32), np.zeros((30, 1, 2))
+    ensemble.biases[-1].data += 5.0  # a large offset in every member
+    with torch.no_grad():
+        member_r = ensemble(torch.as_tensor(obs[:, 0])).numpy().T.astype(np.float64)  # (T, K)
+    rms, centred = tm.RunningMeanStd((2,)), []
+    for r in member_r:
+        rms.update(r[None])
+        centred.append(np.clip((r - rms.mean) / np.sqrt(rms.var + 1e-8), -10, 10))
+    reward = tm.LearnedReward(ensemble, "running_std", 0.0, centre=True)(obs, action)[:, 0]
+    np.testing.assert_allclose(reward, np.array(centred).mean(1), rtol=1e-5, atol=1e-6)
+    assert abs(reward[10:].mean()) < 0.5 < tm.LearnedReward(ensemble, "running_std", 0.0)(obs, action)[10:, 0].mean()
+
+
 def test_member_std_is_the_std_over_demo_states():
     demos = tm.load_demos(SHIPPED["HalfCheetah-v5"], "HalfCheetah-v5")[:3]
     args = tm.Args(ensemble_size=2, reward_steps=5, num_pairs=50, num_val_pairs=20)
@@ -275,6 +292,27 @@ def test_running_mean_std_of_one_env_gives_the_same_bits_as_the_batch_formula():
 
 def test_make_env_applies_the_env_options():
     assert tm.make_env("Ant-v5")().observation_space.shape == (27,)  # Ant-v5 without contact forces
+
+
+def _steps_until_done(env, seed):
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    for t in range(1, 2000):
+        _, _, terminated, truncated, info = env.step(env.action_space.sample())
+        if terminated or truncated:
+            return t, terminated, env.unwrapped.is_healthy
+    raise AssertionError("no episode end in 2,000 steps")
+
+
+def test_fixed_horizon_runs_a_fallen_hopper_to_the_time_limit_and_leaves_halfcheetah_as_it_is():
+    steps, terminated, healthy = _steps_until_done(tm.make_env("Hopper-v5")(), seed=0)
+    assert steps < 100 and terminated and not healthy  # a random policy falls within a few dozen steps
+    steps, terminated, healthy = _steps_until_done(tm.make_env("Hopper-v5", fixed_horizon=True)(), seed=0)
+    assert steps == 1000 and not terminated and not healthy  # it lies fallen until the time limit
+    for env_id in ("HalfCheetah-v5", "Ant-v5"):
+        default, fixed = tm.make_env(env_id)(), tm.make_env(env_id, fixed_horizon=True)()
+        off = {} if env_id == "HalfCheetah-v5" else {"terminate_when_unhealthy": False}  # HalfCheetah never terminates
+        assert fixed.spec.kwargs == default.spec.kwargs | off
 
 
 def test_help_shows_the_defaults_of_the_chosen_env(tmp_path):
