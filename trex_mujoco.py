@@ -90,8 +90,8 @@ class Args:
     """members over their running std, clipped to +-10, then the released code's last member / K, or their mean"""
     ctrl_cost: float = 0.1
     """control penalty weight c in r_hat - c*sum(a^2) (the authors' code: 0.1 in every env)"""
-    centre_reward: bool = False
-    """also subtract each member's running mean before its std (D-REX's normalisation; the authors' code: off)"""
+    centre_reward: Literal["off", "running", "demos"] = "off"
+    """subtract from each member its running mean (D-REX) or its mean on the training demo states (the authors: off)"""
     fixed_horizon: bool = False
     """PPO trains with terminate_when_unhealthy=False (Hopper, Ant): every episode 1,000 steps; evaluation keeps it"""
 
@@ -450,14 +450,18 @@ class Agent(nn.Module):
 
 
 class LearnedReward:
-    """The reward PPO optimises (paper §5.1): each member's r_k(s_{t+1}) (less its running mean with --centre-reward)
-    over the running std of its RL-time outputs, clipped to +-10, combined as --rl-reward says, minus the control penalty
+    """The reward PPO optimises (paper §5.1): each member's r_k(s_{t+1}), less the offset --centre-reward names, over the
+    running std of its RL-time outputs, clipped to +-10, combined as --rl-reward says, minus the control penalty
     c * sum(a^2) of the raw action. Scores a whole rollout in one pass; the running statistics still move in step order,
     as the authors' wrapper did."""
 
-    def __init__(self, ensemble, rl_reward, ctrl_cost, centre=False):
+    def __init__(self, ensemble, rl_reward, ctrl_cost, centre="off", demo_states=None):
         self.ensemble, self.rl_reward, self.ctrl_cost, self.centre = ensemble, rl_reward, ctrl_cost, centre
         self.member_rms = RunningMeanStd((len(ensemble.member_std),))
+        self.offset = 0.0  # --centre-reward off; running: the running mean, set at each step
+        if centre == "demos":  # each member's mean on the training demo states
+            with torch.inference_mode():
+                self.offset = ensemble(torch.as_tensor(demo_states, dtype=torch.float32)).double().mean(1).numpy()
 
     def __call__(self, next_obs, actions):
         """next_obs (T, N, obs_dim) raw s_{t+1}, actions (T, N, act_dim) -> rewards (T, N)."""
@@ -467,7 +471,7 @@ class LearnedReward:
         normalised = np.empty_like(member_r)
         for t in range(len(member_r)):
             self.member_rms.update(member_r[t])
-            centred = member_r[t] - self.member_rms.mean if self.centre else member_r[t]
+            centred = member_r[t] - (self.member_rms.mean if self.centre == "running" else self.offset)
             normalised[t] = np.clip(centred / np.sqrt(self.member_rms.var + 1e-8), -10.0, 10.0)
         # the released code summed the members but returned only the last one / K
         r = normalised.mean(-1) if self.rl_reward == "running_std" else normalised[..., -1] / member_r.shape[-1]
@@ -511,7 +515,7 @@ def log_episodes(writer, episode_sums, true_rewards, learned, final_x, dones, la
     return finished
 
 
-def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
+def train_ppo(ensemble, demo_states, obs_dim, act_dim, args, run_dir, writer):
     """CleanRL's PPO loop on the learned reward; VecNormalize (Baselines) by hand, so that r_hat sees raw observations."""
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -527,7 +531,7 @@ def train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer):
     agent = Agent(obs_dim, act_dim)
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)  # speed: one call
     obs_rms, return_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())  # Baselines: VecNormalize
-    learned_reward = LearnedReward(ensemble, args.rl_reward, args.ctrl_cost, args.centre_reward)  # T-REX
+    learned_reward = LearnedReward(ensemble, args.rl_reward, args.ctrl_cost, args.centre_reward, demo_states)  # T-REX
     state = {"agent": agent, "optimizer": optimizer, "obs_rms": obs_rms, "return_rms": return_rms}  # resume:
     state["member_rms"] = learned_reward.member_rms
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
@@ -764,7 +768,7 @@ def run(args):
     policy_metrics, total_steps, t_reward = None, 0, time.time()
     if not args.reward_only:
         torch.set_num_threads(1)  # speed: PPO's small MLPs run fastest on one thread
-        agent, obs_rms, total_steps = train_ppo(ensemble, obs_dim, act_dim, args, run_dir, writer)
+        agent, obs_rms, total_steps = train_ppo(ensemble, obs_flat, obs_dim, act_dim, args, run_dir, writer)
         save_policy(os.path.join(run_dir, "policy.pt"), agent, obs_rms, args.env)
         eval_seed = args.seed * 1000 + EVAL_SEED_OFFSET
         video_path = os.path.join("videos", os.path.basename(run_dir), "eval-episode-0.webp") if args.capture_video else None

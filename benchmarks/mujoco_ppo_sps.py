@@ -52,7 +52,7 @@ def learned_reward_sps(args):
         writer = SummaryWriter(run_dir)
         start = time.time()
         torch.set_num_threads(1)  # as trex_mujoco.py runs PPO
-        tm.train_ppo(ensemble, obs_dim, act_dim, run_args, run_dir, writer)
+        tm.train_ppo(ensemble, None, obs_dim, act_dim, run_args, run_dir, writer)
         writer.close()
     return args.iterations * 2048 / (time.time() - start), float(re.findall(r"SPS\s+(\d+)", printed.getvalue())[-1])
 

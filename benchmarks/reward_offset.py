@@ -5,6 +5,7 @@ whether living pays. Eq. 3 leaves r_hat + c free on snippets of equal length; th
 what trex_mujoco.py's --centre-reward and --fixed-horizon make of it (see offsets()).
 
     python benchmarks/reward_offset.py runs/Hopper-v5__trex__s1__gt__1/reward_model.pt --env Hopper-v5 --seed 1
+    python benchmarks/reward_offset.py runs/RUN/reward_model.pt --env Hopper-v5 --seed 1 --policy runs/RUN/policy.pt
 """
 
 import json
@@ -14,6 +15,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+import torch
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -35,35 +37,50 @@ class Args:
     seed: int = 1
     """the run's --seed: the random policy's env seed is seed * 1000 + 17, as the evaluation's"""
     steps: int = 2000
-    """random-policy states"""
+    """states per state set"""
+    policy: Optional[str] = None
+    """a PPO run's policy.pt: also r_hat on its states, with and without the env's termination (None: skip)"""
 
 
 def policy_states(env_id, steps, seed, policy="random", fixed_horizon=False):
-    """States reached by a uniform-random or a zero-action policy, episode after episode, with whether each is healthy
-    (the env's is_healthy; always True for an env without it)."""
+    """States reached by a uniform-random or a zero-action policy, or a saved PPO policy's stochastic actions (its
+    policy.pt dict), episode after episode, with whether each is healthy (the env's is_healthy; True for an env without
+    it) and the number of episodes begun."""
     env = tm.make_env(env_id, fixed_horizon=fixed_horizon)()
     env.action_space.seed(seed)
-    states, healthy, (obs, _) = [], [], env.reset(seed=seed)
+    if isinstance(policy, dict):
+        agent, obs_rms = tm.Agent(env.observation_space.shape[0], env.action_space.shape[0]), tm.RunningMeanStd()
+        agent.load_state_dict(policy["agent"])
+        obs_rms.load_state_dict(policy["obs_rms"])
+        generator = torch.Generator().manual_seed(seed)
+    states, healthy, episodes, (obs, _) = [], [], 1, env.reset(seed=seed)
     while len(states) < steps:
-        action = env.action_space.sample() if policy == "random" else np.zeros(env.action_space.shape)
-        obs, _, terminated, truncated, _ = env.step(action)
+        if isinstance(policy, dict):
+            with torch.inference_mode():
+                mean = agent.actor_mean(torch.as_tensor(obs_rms.normalize(obs[None]), dtype=torch.float32))
+                action = (mean + agent.actor_logstd.exp() * torch.randn(mean.shape, generator=generator)).numpy()[0]
+        else:
+            action = env.action_space.sample() if policy == "random" else np.zeros(env.action_space.shape)
+        obs, _, terminated, truncated, _ = env.step(np.clip(action, env.action_space.low, env.action_space.high))
         states.append(obs)
         healthy.append(getattr(env.unwrapped, "is_healthy", True))
         if terminated or truncated:
-            obs, _ = env.reset()
+            (obs, _), episodes = env.reset(), episodes + 1
     env.close()
-    return np.asarray(states, np.float32), np.asarray(healthy)
+    return np.asarray(states, np.float32), np.asarray(healthy), episodes
 
 
-def offsets(ensemble, train_demos, env_id, steps, seed):
+def offsets(ensemble, train_demos, env_id, steps, seed, policy=None):
     """Mean r_hat per state on each state set. With the env's termination, living pays where it is > 0 (the random and
     zero-action rows: where PPO starts, and standing still); --centre-reward pays what is above the policy's own mean;
     with --fixed-horizon every episode is as long, so only differences count: the fallen states (a random policy's past
-    the point where the env would have ended the episode) against the upright ones."""
+    the point where the env would have ended the episode) against the upright ones. With a policy: r_hat on its states
+    and its mean episode length, in the standard env (as evaluated) and the fixed-horizon one (as --fixed-horizon
+    trained it), with the share of fallen states there."""
     env_seed = seed * 1000 + tm.EVAL_SEED_OFFSET
-    random_states, _ = policy_states(env_id, steps, env_seed)
-    still_states, _ = policy_states(env_id, steps, env_seed, policy="zero")
-    horizon_states, healthy = policy_states(env_id, steps, env_seed, fixed_horizon=True)
+    random_states, _, _ = policy_states(env_id, steps, env_seed)
+    still_states, _, _ = policy_states(env_id, steps, env_seed, policy="zero")
+    horizon_states, healthy, _ = policy_states(env_id, steps, env_seed, fixed_horizon=True)
     result = {
         "mean_reward_per_state_random": float(tm.normalised_reward(ensemble, random_states).mean()),
         "mean_reward_per_state_zero_action": float(tm.normalised_reward(ensemble, still_states).mean()),
@@ -73,6 +90,11 @@ def offsets(ensemble, train_demos, env_id, steps, seed):
     }
     if not healthy.all():
         result["mean_reward_per_state_fallen"] = float(tm.normalised_reward(ensemble, horizon_states[~healthy]).mean())
+    for name, fixed_horizon in [("policy", False), ("policy_fixed_horizon", True)] if policy else []:
+        states, healthy, episodes = policy_states(env_id, steps, env_seed, policy, fixed_horizon)
+        result[f"mean_reward_per_state_{name}"] = float(tm.normalised_reward(ensemble, states).mean())
+        result[f"mean_episode_length_{name}"] = steps / episodes if episodes > 1 else float(steps)
+        result[f"fallen_share_{name}"] = float(1 - healthy.mean())
     return result
 
 
@@ -85,7 +107,8 @@ def main():
     except tm.UserError as e:
         sys.exit(f"error: {e}")
     num_train = args.num_demos or tm.STAGES[args.env][args.stage - 1]
-    result = offsets(ensemble, demos[:num_train], args.env, args.steps, args.seed)
+    policy = None if args.policy is None else torch.load(args.policy, map_location="cpu", weights_only=False)
+    result = offsets(ensemble, demos[:num_train], args.env, args.steps, args.seed, policy)
     print(
         json.dumps({"env": args.env, "reward_model": args.reward_model, **result, "command": "python " + " ".join(sys.argv)})
     )

@@ -237,7 +237,8 @@ def test_running_std_rewards_follow_the_authors_wrapper():
 
 
 def test_centred_reward_follows_drex_normalisation():
-    """--centre-reward: (r_k - running mean_k) / running std_k, clipped (D-REX's VecTFPreferenceRewardNormalizedV2)."""
+    """--centre-reward running: (r_k - running mean_k) / running std_k, clipped (D-REX's VecTFPreferenceRewardNormalizedV2);
+    demos: the same with a fixed mean."""
     ensemble = _ensemble_with_std([1.0, 1.0])
     rng = np.random.default_rng(3)
     obs, action = rng.normal(2.0, 1.0, size=(30, 1, 3)).astype(np.float32), np.zeros((30, 1, 2))
@@ -248,9 +249,16 @@ def test_centred_reward_follows_drex_normalisation():
     for r in member_r:
         rms.update(r[None])
         centred.append(np.clip((r - rms.mean) / np.sqrt(rms.var + 1e-8), -10, 10))
-    reward = tm.LearnedReward(ensemble, "running_std", 0.0, centre=True)(obs, action)[:, 0]
+    reward = tm.LearnedReward(ensemble, "running_std", 0.0, centre="running")(obs, action)[:, 0]
     np.testing.assert_allclose(reward, np.array(centred).mean(1), rtol=1e-5, atol=1e-6)
     assert abs(reward[10:].mean()) < 0.5 < tm.LearnedReward(ensemble, "running_std", 0.0)(obs, action)[10:, 0].mean()
+    # demos: a fixed offset, each member's mean on the given states; here the rollout's own states
+    demo_mean, rms, fixed = member_r.mean(0), tm.RunningMeanStd((2,)), []
+    for r in member_r:
+        rms.update(r[None])
+        fixed.append(np.clip((r - demo_mean) / np.sqrt(rms.var + 1e-8), -10, 10))
+    reward = tm.LearnedReward(ensemble, "running_std", 0.0, "demos", obs[:, 0])(obs, action)[:, 0]
+    np.testing.assert_allclose(reward, np.array(fixed).mean(1), rtol=1e-5, atol=1e-6)
 
 
 def test_member_std_is_the_std_over_demo_states():
