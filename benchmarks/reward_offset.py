@@ -45,7 +45,7 @@ class Args:
 def policy_states(env_id, steps, seed, policy="random", fixed_horizon=False):
     """States reached by a uniform-random or a zero-action policy, or a saved PPO policy's stochastic actions (its
     policy.pt dict), episode after episode, with whether each is healthy (the env's is_healthy; True for an env without
-    it) and the number of episodes begun."""
+    it) and the lengths of the episodes that ended."""
     env = tm.make_env(env_id, fixed_horizon=fixed_horizon)()
     env.action_space.seed(seed)
     if isinstance(policy, dict):
@@ -53,7 +53,7 @@ def policy_states(env_id, steps, seed, policy="random", fixed_horizon=False):
         agent.load_state_dict(policy["agent"])
         obs_rms.load_state_dict(policy["obs_rms"])
         generator = torch.Generator().manual_seed(seed)
-    states, healthy, episodes, (obs, _) = [], [], 1, env.reset(seed=seed)
+    states, healthy, lengths, t, (obs, _) = [], [], [], 0, env.reset(seed=seed)
     while len(states) < steps:
         if isinstance(policy, dict):
             with torch.inference_mode():
@@ -64,21 +64,27 @@ def policy_states(env_id, steps, seed, policy="random", fixed_horizon=False):
         obs, _, terminated, truncated, _ = env.step(np.clip(action, env.action_space.low, env.action_space.high))
         states.append(obs)
         healthy.append(getattr(env.unwrapped, "is_healthy", True))
+        t += 1
         if terminated or truncated:
-            (obs, _), episodes = env.reset(), episodes + 1
+            (obs, _), lengths, t = env.reset(), lengths + [t], 0
     env.close()
-    return np.asarray(states, np.float32), np.asarray(healthy), episodes
+    return np.asarray(states, np.float32), np.asarray(healthy), lengths
+
+
+def random_policy_states(env_id, steps, seed):
+    """States reached by a uniform-random policy, episode after episode."""
+    return policy_states(env_id, steps, seed)[0]
 
 
 def offsets(ensemble, train_demos, env_id, steps, seed, policy=None):
     """Mean r_hat per state on each state set. With the env's termination, living pays where it is > 0 (the random and
-    zero-action rows: where PPO starts, and standing still); --centre-reward pays what is above the policy's own mean;
-    with --fixed-horizon every episode is as long, so only differences count: the fallen states (a random policy's past
-    the point where the env would have ended the episode) against the upright ones. With a policy: r_hat on its states
-    and its mean episode length, in the standard env (as evaluated) and the fixed-horizon one (as --fixed-horizon
-    trained it), with the share of fallen states there."""
+    zero-action rows: where PPO starts, and standing still); --centre-reward pays what is above the policy's own mean
+    (running) or above the training demos' (demos: the train_demos row); with --fixed-horizon every episode is as long,
+    so only differences count: the fallen states (a random policy's past the point where the env would have ended the
+    episode) against the upright ones. With a policy: r_hat on its states and its mean episode length, in the standard
+    env (as evaluated) and the fixed-horizon one (as --fixed-horizon trained it), with the share of fallen states."""
     env_seed = seed * 1000 + tm.EVAL_SEED_OFFSET
-    random_states, _, _ = policy_states(env_id, steps, env_seed)
+    random_states = random_policy_states(env_id, steps, env_seed)
     still_states, _, _ = policy_states(env_id, steps, env_seed, policy="zero")
     horizon_states, healthy, _ = policy_states(env_id, steps, env_seed, fixed_horizon=True)
     result = {
@@ -86,14 +92,17 @@ def offsets(ensemble, train_demos, env_id, steps, seed, policy=None):
         "mean_reward_per_state_zero_action": float(tm.normalised_reward(ensemble, still_states).mean()),
         "mean_reward_per_state_worst_demo": float(tm.normalised_reward(ensemble, train_demos[0].obs).mean()),
         "mean_reward_per_state_best_demo": float(tm.normalised_reward(ensemble, train_demos[-1].obs).mean()),
+        "mean_reward_per_state_train_demos": float(
+            tm.normalised_reward(ensemble, np.concatenate([d.obs for d in train_demos])).mean()
+        ),
         "fallen_share_fixed_horizon_random": float(1 - healthy.mean()),
     }
     if not healthy.all():
         result["mean_reward_per_state_fallen"] = float(tm.normalised_reward(ensemble, horizon_states[~healthy]).mean())
     for name, fixed_horizon in [("policy", False), ("policy_fixed_horizon", True)] if policy else []:
-        states, healthy, episodes = policy_states(env_id, steps, env_seed, policy, fixed_horizon)
+        states, healthy, lengths = policy_states(env_id, steps, env_seed, policy, fixed_horizon)
         result[f"mean_reward_per_state_{name}"] = float(tm.normalised_reward(ensemble, states).mean())
-        result[f"mean_episode_length_{name}"] = steps / episodes if episodes > 1 else float(steps)
+        result[f"mean_episode_length_{name}"] = float(np.mean(lengths)) if lengths else None  # None: none ended
         result[f"fallen_share_{name}"] = float(1 - healthy.mean())
     return result
 

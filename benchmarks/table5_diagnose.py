@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import matplotlib.pyplot as plt  # noqa: E402
 from reward_features import FEATURES  # noqa: E402
-from reward_offset import policy_states  # noqa: E402
+from reward_offset import random_policy_states  # noqa: E402
 
 import trex_mujoco as tm  # noqa: E402
 
@@ -176,7 +176,7 @@ def probe_report(ensemble, demos, num_train, names, env_id, seed):
         o = best.copy()
         fn(o)
         edits[name] = {k: (v - base[k]) / unit[k] for k, v in r(o).items()}
-    rand = r(policy_states(env_id, 2000, seed)[0])
+    rand = r(random_policy_states(env_id, 2000, seed))
     return {
         "unit_best3_minus_worst_demo_per_state": unit,
         "edits_of_best3_demo_states_in_units": edits,

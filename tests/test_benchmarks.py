@@ -240,6 +240,29 @@ def test_ablation_rows_follow_the_spec_leave_reused_rewards_out_of_the_mean_and_
     assert result.returncode == 1 and "cannot read the ablation spec" in result.stderr
 
 
+# ---- benchmarks/reward_offset.py ----
+def test_reward_offset_scores_a_saved_policy_on_its_own_states(tmp_path):
+    import torch
+
+    import trex_mujoco as tm
+
+    tm.save_reward_model(str(tmp_path / "reward_model.pt"), tm.RewardEnsemble(11, 2, seed=0), "Hopper-v5", 11)
+    agent, obs_rms = tm.Agent(11, 3), tm.RunningMeanStd((11,))
+    with torch.no_grad():  # a policy whose actions are 0 up to 1e-9: its states must be the zero-action states
+        agent.actor_mean[-1].weight.zero_()
+        agent.actor_mean[-1].bias.zero_()
+        agent.actor_logstd.fill_(-20.0)
+    tm.save_policy(str(tmp_path / "policy.pt"), agent, obs_rms, "Hopper-v5")
+    args = ["--env", "Hopper-v5", "--steps", "300", "--policy", str(tmp_path / "policy.pt")]
+    result = run_script("benchmarks/reward_offset.py", str(tmp_path / "reward_model.pt"), *args, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    out = json.loads(result.stdout)
+    assert out["mean_reward_per_state_policy"] == pytest.approx(out["mean_reward_per_state_zero_action"], rel=1e-5)
+    assert out["mean_reward_per_state_policy"] != pytest.approx(out["mean_reward_per_state_random"], rel=1e-3)
+    assert out["mean_episode_length_policy_fixed_horizon"] is None  # 300 steps: no 1,000-step episode ended
+    assert 0.9 < out["fallen_share_fixed_horizon_random"] <= 1.0  # a random policy falls within a few dozen steps
+
+
 # ---- benchmarks/reward_features.py ----
 def test_reward_features_finds_the_one_feature_a_reward_reads(tmp_path):
     import torch
