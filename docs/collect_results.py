@@ -300,7 +300,7 @@ def table5(folders):
         for (m, env, stage), runs in sorted(run_means.items(), key=lambda item: item[0][1:])
         if "T-REX" in m
     ]
-    print("T-REX runs whose mean distance is below the best demo's (they stand still or fall): " + "; ".join(below))
+    print("\nT-REX runs whose mean distance is below the best demo's (they stand still or fall): " + "; ".join(below))
 
     def cpu(r):
         return f"{r['cpu_time_s'] / 60:.0f} min" if r and r.get("cpu_time_s") else "—"
