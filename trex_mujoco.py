@@ -458,7 +458,7 @@ class LearnedReward:
     def __init__(self, ensemble, rl_reward, ctrl_cost, centre="off", demo_states=None):
         self.ensemble, self.rl_reward, self.ctrl_cost, self.centre = ensemble, rl_reward, ctrl_cost, centre
         self.member_rms = RunningMeanStd((len(ensemble.member_std),))
-        self.offset = 0.0  # --centre-reward off; running: the running mean, set at each step
+        self.offset = 0.0  # --centre-reward off (running uses member_rms.mean instead)
         if centre == "demos":  # each member's mean on the training demo states
             with torch.inference_mode():
                 self.offset = ensemble(torch.as_tensor(demo_states, dtype=torch.float32)).double().mean(1).numpy()
