@@ -705,6 +705,8 @@ def make_run_dir(run_name):
 
 def write_results(path, results, t0, args):
     results.update(wall_time_s=time.time() - t0, cpu_time_s=time.process_time())  # cpu: all threads of this process
+    with open(args.demos, "rb") as f:  # the demo file's data, together with its meta.command
+        results.update(demos_sha256=hashlib.sha256(f.read()).hexdigest())
     results.update(command="python " + " ".join(sys.argv), args=vars(args))
     save_atomic(path, lambda p: open(p, "w").write(json.dumps(results, indent=2)))
     print(f"results: {path}")

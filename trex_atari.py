@@ -846,6 +846,7 @@ def run(args, make_envs=make_vector_env):
         "enduro_mode": args.enduro_mode,
         "mask": list(mask),
         "demos": {"best_return": float(scores.max()), "mean_return": float(scores.mean())},
+        "demos_sha256": hashlib.sha256(open(args.demos, "rb").read()).hexdigest(),  # with the file's meta.command
         "reward": reward_metrics,
         "policy": policy_metrics,
         "total_timesteps": total_steps,

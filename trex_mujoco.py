@@ -9,6 +9,7 @@ The numbers are the paper's (§5.1, App. B) where it gives them and the authors'
 docs/paper_vs_code.md lists every place where the two differ and which one this script follows.
 """
 
+import hashlib
 import inspect
 import json
 import os
@@ -786,6 +787,7 @@ def run(args):
                "ctrl_cost": args.ctrl_cost, "total_timesteps": total_steps, "wall_time_s": time.time() - t0,
                "phase_wall_time_s": {"demos_and_reward": t_reward - t0, "ppo_and_evaluation": time.time() - t_reward},
                "cpu_time_s": time.process_time(),  # all threads of this process, however many runs shared the cores
+               "demos_sha256": hashlib.sha256(open(args.demos, "rb").read()).hexdigest(),  # with the file's meta.command
                "command": "python " + " ".join(sys.argv), "args": vars(args)}  # fmt: skip
     save_atomic(os.path.join(run_dir, "results.json"), lambda p: open(p, "w").write(json.dumps(results, indent=2)))
     writer.close()

@@ -1,7 +1,9 @@
 """The gait of each trajectory of a MuJoCo demo file: its checkpoint, true return, forward distance, mean cos(root
 tilt) (1: torso upright, -1: on its back) and mean forward velocity, ranked by return; then each paper stage's best
-demo and the acceptance rule of docs/demos.md (upright: mean cos >= 0.5; the best demo of every stage upright, at least
-80 % of all trajectories upright, and a trajectory beyond the last stage's best demo).
+demo and the acceptance rules of docs/demos.md (upright: mean cos >= 0.5). The first rule: the best demo of every stage
+upright, at least 80 % of all trajectories upright, and a trajectory beyond the last stage's best demo. The amended rule
+(the paper's stages 1 and 2 crawl): the last stage's best demo upright, at least 80 % of the trajectories upright from
+the first checkpoint whose demo is upright on, and a trajectory beyond the last stage's best demo.
 
     python benchmarks/demo_gait.py --env HalfCheetah-v5 --out docs/results/demo_gait/HalfCheetah-v5.json
 """
@@ -79,6 +81,18 @@ def main():
     }
     rule["passes"] = rule["best_demo_of_every_stage_upright"] and rule["upright_share"] >= UPRIGHT_SHARE
     rule["passes"] = bool(rule["passes"] and rule["beyond_last_stage_best_demo"])
+    by_time = [u for _, u in sorted(zip([r["checkpoint"] for r in rows], upright), key=lambda cu: cu[0])]
+    later = by_time[by_time.index(True) :] if any(by_time) else []
+    amended = {
+        "last_stage_best_demo_upright": stages[-1]["upright"],
+        "upright_share_from_first_upright": sum(later) / len(later) if later else 0.0,
+        "beyond_last_stage_best_demo": rule["beyond_last_stage_best_demo"],
+    }
+    amended["passes"] = bool(
+        amended["last_stage_best_demo_upright"]
+        and amended["upright_share_from_first_upright"] >= UPRIGHT_SHARE
+        and amended["beyond_last_stage_best_demo"]
+    )
     for k, s in enumerate(stages, 1):
         print(
             f"stage {k} (worst {s['size']}): best demo checkpoint {s['checkpoint']}, distance {s['distance']:.2f}, "
@@ -87,6 +101,11 @@ def main():
     print(
         f"upright {sum(upright)}/{len(rows)} ({rule['upright_share']:.0%}); best trajectory "
         f"{rule['best_trajectory_distance']:.2f}; rule {'passes' if rule['passes'] else 'fails'}"
+    )
+    print(
+        f"amended rule: last stage's best demo {'upright' if amended['last_stage_best_demo_upright'] else 'not upright'}, "
+        f"upright {sum(later)}/{len(later)} ({amended['upright_share_from_first_upright']:.0%}) from the first upright "
+        f"checkpoint on; {'passes' if amended['passes'] else 'fails'}"
     )
     if args.out:
         with open(path, "rb") as f:
@@ -98,6 +117,7 @@ def main():
             "demos_sha256": sha,
             "stages": stages,
             "rule": rule,
+            "amended_rule": amended,
             "trajectories": rows,
         }
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
