@@ -114,9 +114,14 @@ def demo_env_id(path):
     """The env a demo file was made for."""
     try:
         with np.load(path, allow_pickle=False) as f:
-            return json.loads(str(f["meta"]))["env_id"]
+            meta = json.loads(str(f["meta"])) if "meta" in f.files else None
     except Exception as e:
         raise tm.UserError(f"cannot read '{path}' as a demo file ({type(e).__name__})") from None
+    if not isinstance(meta, dict) or "env_id" not in meta:
+        raise tm.UserError(
+            f"demo file '{path}' has no meta with an env_id (JSON, docs/demos.md); name the env it was made for"
+        )
+    return meta["env_id"]
 
 
 class Clip(NamedTuple):
@@ -162,11 +167,19 @@ def play_policy(path, state, args):
     return Clip(steps.__getitem__, len(steps), caption, ATARI_FPS) if atari else mujoco_clip(env, steps, caption)
 
 
+def trajectory_index(n, trajectory):
+    """--trajectory, checked against the file's n trajectories."""
+    if not -n <= trajectory < n:
+        raise tm.UserError(f"--trajectory {trajectory} is outside the file's {n} trajectories; pass 0..{n - 1}, or -{n}..-1")
+    return trajectory
+
+
 def play_demo(path, env_id, args):
     """A Clip of trajectory --trajectory of the demo file at path (at most --max-steps steps)."""
     if bco.is_atari(env_id):
         return play_atari_demo(path, env_id, args)
-    demo = tm.load_demos(path, env_id)[args.trajectory]  # checked; worst -> best by true return, as argsort ranks them
+    demos = tm.load_demos(path, env_id)  # checked; worst -> best by true return, as argsort ranks them
+    demo = demos[trajectory_index(len(demos), args.trajectory)]
     with np.load(path) as f:
         i = np.argsort(f["traj_return"], kind="stable")[args.trajectory]
         x_after = f["x_position"][f["traj_ptr"][i] : f["traj_ptr"][i + 1]]  # x after each row's step
@@ -191,7 +204,7 @@ def play_atari_demo(path, env_id, args):
     data, _ = ta.read_demo_arrays(path, env_id)
     extrapolation = data.get("episode_extrapolation", np.zeros(len(data["episode_return"]), bool))
     order = np.lexsort((data["episode_return"], extrapolation))  # as trex_atari.load_demos: the demos, then the held out
-    i, ptr = order[args.trajectory], data["episode_ptr"]
+    i, ptr = order[trajectory_index(len(order), args.trajectory)], data["episode_ptr"]
     caption = f"demo {data['episode_name'][i]}: score {data['episode_return'][i]:g}"
     if "frames" in data:
         gray = data["frames"][ptr[i] : ptr[i + 1]][: args.max_steps + 1]
@@ -256,6 +269,7 @@ def main():
         env_ids |= {demo_env_id(args.demos)} if args.demos else set()
         if len(env_ids) > 1:
             raise tm.UserError(f"the demo file and the policy are for different envs: {', '.join(sorted(env_ids))}")
+        tm.check_renderer(lambda: make_render_env(next(iter(env_ids)), args))
         clips = [play_demo(args.demos, env_ids.pop(), args)] if args.demos else []
         clips += [play_policy(args.policy, policy, args)] if policy else []
     except (tm.UserError, ta.UserError) as e:

@@ -17,6 +17,7 @@ import os
 import random
 import sys
 import time
+import warnings
 import zipfile
 from dataclasses import dataclass
 from typing import Annotated, Optional
@@ -173,6 +174,10 @@ def load_atari_demos(path, env_id):
         raise UserError(
             f"'{path}' is not a replay-form Atari demo file (GAIL needs the demo actions); make one "
             f"with: python gen_demos_ppo.py --env {env_id} --rollout-from CHECKPOINT --rollout-episodes 10"
+        )
+    if problem := atari_demo_problem(data):
+        raise UserError(
+            f"demo file '{path}': {problem} (docs/demos.md's formats); make one with: python gen_demos_ppo.py --env {env_id}"
         )
     frames, frame_ptr = cached_replay(path, lambda: replay_all(data, meta, env_id, path))
     keep = np.flatnonzero(~data.get("episode_extrapolation", np.zeros(len(frame_ptr) - 1, bool)))
@@ -916,16 +921,42 @@ def check_args(args):
         raise UserError(
             f"'{args.demos}' is not a demo file (not an .npz archive); make one with: python gen_demos_ppo.py --env {args.env}"
         )
+    if args.capture_video:
+        check_renderer(
+            make_atari_env(args.env, False, "rgb_array") if is_atari(args.env) else make_mujoco_env(args.env, "rgb_array")
+        )
+
+
+def check_renderer(make):
+    """Render one frame before any work (--capture-video), so that a renderer that cannot start costs no training."""
+    try:
+        with warnings.catch_warnings(), make() as env:
+            warnings.simplefilter("ignore")  # glfw warns before it fails
+            env.reset(seed=0)
+            env.render()
+    except Exception as e:
+        sys.unraisablehook = lambda _: None  # the half-made GL context fails again as it is freed; the run stops here
+        gl = os.environ.get("MUJOCO_GL")
+        raise UserError(
+            f"cannot render a frame ({type(e).__name__}) with MUJOCO_GL={gl}; without a display, set MUJOCO_GL=egl"
+        ) from None
 
 
 def check_mujoco_demos(data, meta, path, env_id, stage):
-    missing = [k for k in ("obs", "actions", "traj_ptr", "traj_return", "traj_distance") if k not in data]
-    if missing:
-        raise UserError(f"'{path}' is not a MuJoCo demo file (missing {', '.join(missing)})")
+    keys = "obs actions rewards x_position traj_ptr episode_ptr traj_checkpoint traj_return traj_distance".split()
+    if missing := [k for k in keys if k not in data]:
+        raise UserError(
+            f"'{path}' is not a MuJoCo demo file (missing {', '.join(missing)}); "
+            f"make one with: python gen_demos_ppo.py --env {env_id}"
+        )
     if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
         raise UserError(
             f"demo file '{path}' was made with env options {meta.get('env_kwargs', {})}, this script "
             f"uses {ENV_KWARGS.get(env_id, {})}; regenerate it with: python gen_demos_ppo.py --env {env_id}"
+        )
+    if problem := mujoco_demo_problem(data):
+        raise UserError(
+            f"demo file '{path}': {problem} (docs/demos.md's format); regenerate it: python gen_demos_ppo.py --env {env_id}"
         )
     if env_id not in STAGES or not 1 <= stage <= len(STAGES[env_id]):
         raise UserError(f"{env_id} has no stage {stage} (stages: {STAGES.get(env_id, 'none')})")
@@ -935,6 +966,57 @@ def check_mujoco_demos(data, meta, path, env_id, stage):
         )
 
 
+def mujoco_demo_problem(data):
+    """What is wrong with a MuJoCo demo file's arrays against docs/demos.md's table (dtype kind, shape, pointers), or None."""
+    n, t = len(data["obs"]), len(data["traj_ptr"]) - 1
+    spec = {"obs": ("f", 2, n), "actions": ("f", 2, n), "rewards": ("f", 1, n), "x_position": ("f", 1, n),
+            "traj_ptr": ("iu", 1, t + 1), "episode_ptr": ("iu", 1, None), "traj_checkpoint": ("iu", 1, t),
+            "traj_return": ("f", 1, t), "traj_distance": ("f", 1, t)}  # fmt: skip
+    for key, (kinds, ndim, rows) in spec.items():
+        v = data[key]
+        if v.dtype.kind not in kinds or v.ndim != ndim or (rows is not None and len(v) != rows):
+            kind = {"f": "float", "iu": "integer"}[kinds]
+            return f"{key} is {v.dtype} {v.shape}, expected {ndim}-d {kind} with {rows or 'E+1'} rows"
+    for key in ("traj_ptr", "episode_ptr"):
+        ptr = data[key]
+        if len(ptr) < 2 or ptr[0] != 0 or ptr[-1] != n:
+            ends = f"{ptr[0]}..{ptr[-1]}" if len(ptr) else "empty"
+            return f"{key} must run from 0 to {n} (the rows of obs) with at least 2 entries, it is {ends}"
+        if (np.diff(ptr) <= 0).any():
+            k = int(np.argmax(np.diff(ptr) <= 0)) + 1
+            return f"{key} must increase, but entry {k} ({ptr[k]}) is not above entry {k - 1} ({ptr[k - 1]})"
+    if not np.isin(data["traj_ptr"], data["episode_ptr"]).all():
+        return "a traj_ptr entry is not an episode boundary (a trajectory is whole episodes)"
+    return None
+
+
+def atari_demo_problem(data):
+    """What is wrong with an Atari demo file's arrays against docs/demos.md's tables (dtype, shape, pointers), or None."""
+    frames = "frames" in data
+    required = ("frames",) if frames else ("actions", "episode_seed")
+    if missing := [k for k in (*required, "episode_ptr", "episode_return", "episode_name") if k not in data]:
+        return f"not an Atari demo file (missing {', '.join(missing)})"
+    n, e = len(data["frames" if frames else "actions"]), len(data["episode_ptr"]) - 1
+    spec = {"episode_ptr": ("iu", e + 1), "episode_return": ("fiu", e), "episode_name": ("U", e)}
+    spec |= {"frames": ("u", n)} if frames else {"actions": ("iu", n), "episode_seed": ("iu", e)}
+    spec |= {k: v for k, v in {"episode_extrapolation": ("b", e), "episode_length": ("iu", e)}.items() if k in data}
+    for key, (kinds, rows) in spec.items():
+        v = data[key]
+        if v.dtype.kind not in kinds or len(v.shape) != (3 if key == "frames" else 1) or len(v) != rows:
+            kind = {"iu": "integer", "fiu": "numeric", "U": "string", "b": "bool", "u": "uint8"}[kinds]
+            return f"{key} is {v.dtype} {v.shape}, expected {rows} rows of {kind}"
+    if frames and (data["frames"].dtype != np.uint8 or data["frames"].shape[1:] != (84, 84)):
+        return f"frames must be uint8 (N, 84, 84) preprocessed frames, got {data['frames'].dtype} {data['frames'].shape}"
+    ptr, least = data["episode_ptr"], 2 if frames else 1  # frames: o_0..o_T of each episode, T >= 1
+    if len(ptr) < 2 or ptr[0] != 0 or ptr[-1] != n:
+        ends = f"{ptr[0]}..{ptr[-1]}" if len(ptr) else "empty"
+        return f"episode_ptr must run from 0 to {n} (the rows it indexes) with at least 2 entries, it is {ends}"
+    if (np.diff(ptr) < least).any():
+        k = int(np.argmax(np.diff(ptr) < least)) + 1
+        return f"episode_ptr must increase by at least {least}, but entry {k} ({ptr[k]}) follows {ptr[k - 1]}"
+    return None
+
+
 def read_demo_file(path, env_id):
     make = f"make one with: python gen_demos_ppo.py --env {env_id}"
     if not os.path.exists(path):
@@ -942,11 +1024,13 @@ def read_demo_file(path, env_id):
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
-        meta = json.loads(str(data["meta"]))
+        meta = json.loads(str(data["meta"])) if "meta" in data else None
     except Exception as e:
         raise UserError(
             f"cannot read demo file '{path}' ({type(e).__name__}: {e}); it is corrupt or not a demo file; {make}"
         ) from None
+    if not isinstance(meta, dict) or "env_id" not in meta:
+        raise UserError(f"demo file '{path}' has no meta with an env_id (JSON, docs/demos.md); {make}")
     if meta.get("env_id") != env_id:
         raise UserError(
             f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env "

@@ -16,6 +16,7 @@ import pickle
 import random
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Annotated, Optional
 
@@ -750,6 +751,23 @@ def check_args(args):
         if not (state and state.get("out") == os.path.abspath(out)):
             shipped = " (the shipped demos when run from the repository root)" if args.out is None else ""
             raise UserError(f"{out} exists{shipped}; pass --out NEW.npz, or --overwrite to replace it")
+    if args.capture_video:
+        check_renderer(make_atari_env(args.env, False, "rgb_array") if atari else make_mujoco_env(args.env, "rgb_array"))
+
+
+def check_renderer(make):
+    """Render one frame before any work (--capture-video), so that a renderer that cannot start costs no training."""
+    try:
+        with warnings.catch_warnings(), make() as env:
+            warnings.simplefilter("ignore")  # glfw warns before it fails
+            env.reset(seed=0)
+            env.render()
+    except Exception as e:
+        sys.unraisablehook = lambda _: None  # the half-made GL context fails again as it is freed; the run stops here
+        gl = os.environ.get("MUJOCO_GL")
+        raise UserError(
+            f"cannot render a frame ({type(e).__name__}) with MUJOCO_GL={gl}; without a display, set MUJOCO_GL=egl"
+        ) from None
 
 
 def out_path(args):

@@ -17,6 +17,7 @@ import os
 import random
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Annotated, Optional
 
@@ -1002,6 +1003,23 @@ def check_args(args, run_dir, reward_path, reward_checkpoint_path):
         raise UserError(f"--resume: no run folder {run_dir}; pass the --run-name of the run to continue")
     if not args.resume and (os.path.exists(reward_path) or os.path.exists(reward_checkpoint_path)):
         raise UserError(f"{run_dir} already holds a run; pass --resume to continue it, or another --run-name")
+    if args.capture_video:
+        check_renderer(make_env(args.env, training=False, render_mode="rgb_array"))
+
+
+def check_renderer(make):
+    """Render one frame before any work (--capture-video), so that a renderer that cannot start costs no training."""
+    try:
+        with warnings.catch_warnings(), make() as env:
+            warnings.simplefilter("ignore")  # glfw warns before it fails
+            env.reset(seed=0)
+            env.render()
+    except Exception as e:
+        sys.unraisablehook = lambda _: None  # the half-made GL context fails again as it is freed; the run stops here
+        gl = os.environ.get("MUJOCO_GL")
+        raise UserError(
+            f"cannot render a frame ({type(e).__name__}) with MUJOCO_GL={gl}; without a display, set MUJOCO_GL=egl"
+        ) from None
 
 
 def read_demo_arrays(path, env_id):
@@ -1012,23 +1030,48 @@ def read_demo_arrays(path, env_id):
     try:
         with np.load(path, allow_pickle=False) as f:
             data = {k: f[k] for k in f.files}
-        meta = json.loads(str(data["meta"])) if "meta" in data else {}
+        meta = json.loads(str(data["meta"])) if "meta" in data else None
     except Exception as e:  # numpy's own message may suggest allow_pickle=True, which a demo file never needs
         raise UserError(f"'{path}' is not a demo file (cannot read it as .npz: {type(e).__name__}); {make}") from None
-    required = ("frames",) if "frames" in data else ("actions", "episode_seed")
-    missing = [k for k in (*required, "episode_ptr", "episode_return", "episode_name") if k not in data]
-    if missing:
-        raise UserError(f"'{path}' is not an Atari demo file (missing {', '.join(missing)}); {make}")
-    if meta.get("env_id") != env_id:
-        env = meta.get("env_id")
+    if not isinstance(meta, dict) or "env_id" not in meta:
+        raise UserError(f"demo file '{path}' has no meta with an env_id (JSON, docs/demos.md); add one: "
+                        f"meta=json.dumps({{'env_id': '{env_id}'}}) for a file of {env_id}")  # fmt: skip
+    if meta["env_id"] != env_id:
+        env = meta["env_id"]
         raise UserError(f"demo file '{path}' was made for {env}, not {env_id}; pass --env {env} or a demo file for {env_id}")
-    if "frames" in data and (data["frames"].dtype != np.uint8 or data["frames"].shape[1:] != (84, 84)):
-        got = f"{data['frames'].dtype} {data['frames'].shape}"
-        raise UserError(f"'{path}': frames must be uint8 (N, 84, 84) preprocessed frames, got {got}")
+    if problem := atari_demo_problem(data):
+        raise UserError(f"demo file '{path}': {problem} (docs/demos.md's formats); {make}")
     if bad := [k for k, v in data.items() if v.dtype.kind == "f" and not np.isfinite(v).all()]:
         what = f"non-finite values (NaN or inf) in {', '.join(bad)}"
         raise UserError(f"demo file '{path}' has {what}; regenerate it: python gen_demos_ppo.py --env {env_id}")
     return data, meta
+
+
+def atari_demo_problem(data):
+    """What is wrong with an Atari demo file's arrays against docs/demos.md's tables (dtype, shape, pointers), or None."""
+    frames = "frames" in data
+    required = ("frames",) if frames else ("actions", "episode_seed")
+    if missing := [k for k in (*required, "episode_ptr", "episode_return", "episode_name") if k not in data]:
+        return f"not an Atari demo file (missing {', '.join(missing)})"
+    n, e = len(data["frames" if frames else "actions"]), len(data["episode_ptr"]) - 1
+    spec = {"episode_ptr": ("iu", e + 1), "episode_return": ("fiu", e), "episode_name": ("U", e)}
+    spec |= {"frames": ("u", n)} if frames else {"actions": ("iu", n), "episode_seed": ("iu", e)}
+    spec |= {k: v for k, v in {"episode_extrapolation": ("b", e), "episode_length": ("iu", e)}.items() if k in data}
+    for key, (kinds, rows) in spec.items():
+        v = data[key]
+        if v.dtype.kind not in kinds or len(v.shape) != (3 if key == "frames" else 1) or len(v) != rows:
+            kind = {"iu": "integer", "fiu": "numeric", "U": "string", "b": "bool", "u": "uint8"}[kinds]
+            return f"{key} is {v.dtype} {v.shape}, expected {rows} rows of {kind}"
+    if frames and (data["frames"].dtype != np.uint8 or data["frames"].shape[1:] != (84, 84)):
+        return f"frames must be uint8 (N, 84, 84) preprocessed frames, got {data['frames'].dtype} {data['frames'].shape}"
+    ptr, least = data["episode_ptr"], 2 if frames else 1  # frames: o_0..o_T of each episode, T >= 1
+    if len(ptr) < 2 or ptr[0] != 0 or ptr[-1] != n:
+        ends = f"{ptr[0]}..{ptr[-1]}" if len(ptr) else "empty"
+        return f"episode_ptr must run from 0 to {n} (the rows it indexes) with at least 2 entries, it is {ends}"
+    if (np.diff(ptr) < least).any():
+        k = int(np.argmax(np.diff(ptr) < least)) + 1
+        return f"episode_ptr must increase by at least {least}, but entry {k} ({ptr[k]}) follows {ptr[k - 1]}"
+    return None
 
 
 def cached_replay(path, replay):

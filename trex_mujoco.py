@@ -9,6 +9,7 @@ The numbers are the paper's (§5.1, App. B) where it gives them and the authors'
 docs/paper_vs_code.md lists every place where the two differ and which one this script follows.
 """
 
+import csv
 import hashlib
 import inspect
 import json
@@ -16,6 +17,7 @@ import os
 import random
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Annotated, Literal, Optional
 
@@ -59,6 +61,9 @@ class Args:
     """rank demos by true return, by checkpoint (time-ordered, paper §5.3), or by true return with noise"""
     noise_swaps: int = 0
     """--ranking noisy: number of random adjacent swaps applied to the true order (paper §5.3)"""
+    preferences: Optional[str] = None
+    """CSV of pairwise labels on demo names (label_demos.py; A,B,label[,scoreA,scoreB], label 1: B preferred; a demo's
+    name is its checkpoint, 00035); snippet pairs come from the labelled pairs (paper App. F). None: from --ranking"""
     seed: int = 1
     """seed of pair sampling, reward nets, PPO and evaluation"""
 
@@ -196,17 +201,22 @@ def flatten_demos(demos):
     return torch.as_tensor(np.concatenate([d.obs for d in demos])), lengths, offsets, episodes
 
 
-def sample_pairs(lengths, offsets, episodes, ranks, num_pairs, snippet_len, snippet_mode, rng):
+def sample_pairs(lengths, offsets, episodes, ranks, num_pairs, snippet_len, snippet_mode, rng, labelled=None):
     """Random pairs of distinct demos, one snippet of each. Returns int arrays (start_a, len_a, start_b, len_b, label):
     snippet starts as offsets into the flattened demo states, and label = 1 if the demo of b ranks higher.
     window: a snippet_len window anywhere in the demo; it may contain an episode reset.
     episode: a random episode of the demo, a snippet_len window inside it, or the whole episode when it is shorter.
     Short episodes then give snippets of unequal length, which pins the constant in r_hat that equal lengths leave free
-    (eq. 3 is unchanged by r_hat + c only when both snippets have the same length)."""
+    (eq. 3 is unchanged by r_hat + c only when both snippets have the same length).
+    labelled: (P, 2) (worse, better) demo pairs of a person's labels; each snippet pair then comes from one of them."""
     n = len(lengths)
-    demo_a = rng.integers(n, size=num_pairs)
-    demo_b = (demo_a + rng.integers(1, n, size=num_pairs)) % n  # never the same demo, so never equal rank
-    label = (ranks[demo_b] > ranks[demo_a]).astype(np.int64)
+    if labelled is None:
+        demo_a = rng.integers(n, size=num_pairs)
+        demo_b = (demo_a + rng.integers(1, n, size=num_pairs)) % n  # never the same demo, so never equal rank
+        label = (ranks[demo_b] > ranks[demo_a]).astype(np.int64)
+    else:
+        pick, label = rng.integers(len(labelled), size=num_pairs), rng.integers(2, size=num_pairs)
+        demo_a, demo_b = labelled[pick, 1 - label], labelled[pick, label]  # label 1: b is the better one
 
     def snippets(demo):
         if snippet_mode == "window":
@@ -722,6 +732,7 @@ def evaluate_policy(agent, obs_rms, env_id, episodes, seed, video_path=None):
 def run(args):
     t0 = time.time()
     obs_dim, act_dim, num_train, demos = check_inputs(args)
+    labelled = read_preferences(args.preferences, demos[:num_train]) if args.preferences else None
     run_dir = make_run_dir(args)
     torch.set_flush_denormal(True)  # speed: the L2-decayed reward nets produce subnormals, which slow CPU matmuls
 
@@ -732,6 +743,9 @@ def run(args):
     ranks = np.empty(num_train, np.int64)
     ranks[order] = np.arange(num_train)  # ranks[i] = position of train_demos[i] in the ranking
     correctness = total_order_correctness(order, true_returns)
+    agreement = None if labelled is None else label_agreement(labelled, true_returns)
+    if agreement is not None:
+        print(f"{args.preferences}: {len(labelled)} labelled pairs, agreement with the true ranking {agreement:.3f}")
     best_distance = max(d.distance for d in train_demos)
     print(f"{args.env}: {num_train} demos (of {len(demos)}), best return {true_returns.max():.1f}, best distance "
           f"{best_distance:.2f}; ranking '{args.ranking}', total order correctness {correctness:.3f}")  # fmt: skip
@@ -744,11 +758,11 @@ def run(args):
     obs_flat, lengths, offsets, episodes = flatten_demos(train_demos)
     sample = (lengths, offsets, episodes, ranks)
     rng = np.random.default_rng([args.seed, 99])  # validation pairs: one set for every member, learned or loaded
-    val_pairs = sample_pairs(*sample, args.num_val_pairs, args.snippet_len, args.snippet_mode, rng)
+    val_pairs = sample_pairs(*sample, args.num_val_pairs, args.snippet_len, args.snippet_mode, rng, labelled)
     if reward_source is None:
         # member k's pairs depend on (seed, k) only
         rngs = [np.random.default_rng([args.seed, k]) for k in range(args.ensemble_size)]
-        train_pairs = [sample_pairs(*sample, args.num_pairs, args.snippet_len, args.snippet_mode, rng) for rng in rngs]
+        train_pairs = [sample_pairs(*sample, args.num_pairs, args.snippet_len, args.snippet_mode, r, labelled) for r in rngs]
         ensemble = learn_reward(
             obs_flat, train_pairs, val_pairs, writer, args.seed, args.snippet_len, args.reward_steps,
             args.reward_batch_size, args.reward_lr, args.reward_l2
@@ -783,7 +797,8 @@ def run(args):
     demo_stats |= {"best_distance": float(best_distance), "mean_distance": float(np.mean([d.distance for d in train_demos]))}
     results = {"env": args.env, "algo": "trex", "seed": args.seed, "stage": args.stage if args.num_demos is None else None,
                "num_demos": num_train, "ranking": args.ranking, "noise_swaps": args.noise_swaps,
-               "total_order_correctness": correctness, "demos": demo_stats, "reward": reward_metrics, "policy": policy_metrics,
+               "total_order_correctness": correctness, "label_agreement": agreement,
+               "demos": demo_stats, "reward": reward_metrics, "policy": policy_metrics,
                "ctrl_cost": args.ctrl_cost, "total_timesteps": total_steps, "wall_time_s": time.time() - t0,
                "phase_wall_time_s": {"demos_and_reward": t_reward - t0, "ppo_and_evaluation": time.time() - t_reward},
                "cpu_time_s": time.process_time(),  # all threads of this process, however many runs shared the cores
@@ -857,28 +872,90 @@ def load_demos(path, env_id):
         with np.load(path, allow_pickle=False) as f:
             if missing := [k for k in DEMO_KEYS if k not in f.files]:
                 raise UserError(f"'{path}' is not a demo file (missing {', '.join(missing)}); make one with: {make}")
-            data = {k: f[k] for k in ("obs", "rewards", "traj_ptr", "episode_ptr", "traj_checkpoint", "traj_return")}
-            data["traj_distance"] = f["traj_distance"]
-            meta = json.loads(str(f["meta"]))
+            data = {k: f[k] for k in DEMO_KEYS}
+            meta = json.loads(str(data.pop("meta")))
     except UserError:
         raise
     except ValueError:  # np.load's answer to a file that is no .npz archive
         raise UserError(f"'{path}' is not a demo file (not an .npz archive); make one with: {make}") from None
     except Exception as e:
         raise UserError(f"cannot read demo file '{path}' ({type(e).__name__}): it is corrupt; regenerate it: {make}") from None
+    if not isinstance(meta, dict) or "env_id" not in meta:
+        raise UserError(f"demo file '{path}' has no meta with an env_id (JSON, docs/demos.md); regenerate it: {make}")
     if meta.get("env_id") != env_id:
         raise UserError(f"demo file '{path}' was made for {meta.get('env_id')}, not {env_id}; pass --env {meta.get('env_id')}")
-    if bad := [k for k in ("obs", "rewards", "traj_return", "traj_distance") if not np.isfinite(data[k]).all()]:
-        raise UserError(f"demo file '{path}' has non-finite values (NaN or inf) in {', '.join(bad)}; regenerate it: {make}")
     if meta.get("env_kwargs", {}) != ENV_KWARGS.get(env_id, {}):
         options = f"{meta.get('env_kwargs', {})}, this script uses {ENV_KWARGS.get(env_id, {})}"
         raise UserError(f"demo file '{path}' was made with env options {options}; regenerate it: {make}")
+    if problem := mujoco_demo_problem(data):
+        raise UserError(f"demo file '{path}': {problem} (docs/demos.md's format); regenerate it: {make}")
+    if bad := [k for k in ("obs", "rewards", "traj_return", "traj_distance") if not np.isfinite(data[k]).all()]:
+        raise UserError(f"demo file '{path}' has non-finite values (NaN or inf) in {', '.join(bad)}; regenerate it: {make}")
     demos, traj_ptr, episode_ptr = [], data["traj_ptr"], data["episode_ptr"]
     for i, (start, end) in enumerate(zip(traj_ptr[:-1], traj_ptr[1:])):
         episode_lengths = np.diff(episode_ptr[(episode_ptr >= start) & (episode_ptr <= end)])
         true_return, distance = float(data["traj_return"][i]), float(data["traj_distance"][i])
         demos.append(Demo(data["obs"][start:end], episode_lengths, true_return, distance, int(data["traj_checkpoint"][i])))
     return sorted(demos, key=lambda d: d.true_return)
+
+
+def mujoco_demo_problem(data):
+    """What is wrong with a MuJoCo demo file's arrays against docs/demos.md's table (dtype kind, shape, pointers), or None."""
+    n, t = len(data["obs"]), len(data["traj_ptr"]) - 1
+    spec = {"obs": ("f", 2, n), "actions": ("f", 2, n), "rewards": ("f", 1, n), "x_position": ("f", 1, n),
+            "traj_ptr": ("iu", 1, t + 1), "episode_ptr": ("iu", 1, None), "traj_checkpoint": ("iu", 1, t),
+            "traj_return": ("f", 1, t), "traj_distance": ("f", 1, t)}  # fmt: skip
+    for key, (kinds, ndim, rows) in spec.items():
+        v = data[key]
+        if v.dtype.kind not in kinds or v.ndim != ndim or (rows is not None and len(v) != rows):
+            kind = {"f": "float", "iu": "integer"}[kinds]
+            return f"{key} is {v.dtype} {v.shape}, expected {ndim}-d {kind} with {rows or 'E+1'} rows"
+    for key in ("traj_ptr", "episode_ptr"):
+        ptr = data[key]
+        if len(ptr) < 2 or ptr[0] != 0 or ptr[-1] != n:
+            ends = f"{ptr[0]}..{ptr[-1]}" if len(ptr) else "empty"
+            return f"{key} must run from 0 to {n} (the rows of obs) with at least 2 entries, it is {ends}"
+        if (np.diff(ptr) <= 0).any():
+            k = int(np.argmax(np.diff(ptr) <= 0)) + 1
+            return f"{key} must increase, but entry {k} ({ptr[k]}) is not above entry {k - 1} ({ptr[k - 1]})"
+    if not np.isin(data["traj_ptr"], data["episode_ptr"]).all():
+        return "a traj_ptr entry is not an episode boundary (a trajectory is whole episodes)"
+    return None
+
+
+def demo_name(demo):
+    """A MuJoCo demo's name in a preferences CSV: its checkpoint, as label_demos.py names it."""
+    return f"{demo.checkpoint:05d}"
+
+
+def read_preferences(path, demos):
+    """A preferences CSV (the form trex_atari.py reads, paper App. F) on these demos: (P, 2) (worse, better) indices.
+    Where it carries scoreA/scoreB, they must be the demo file's true returns of those demos."""
+    index = {demo_name(d): i for i, d in enumerate(demos)}
+    if not os.path.exists(path):
+        raise UserError(f"preferences file '{path}' not found; make one with label_demos.py")
+    with open(path, newline="", encoding="utf-8-sig") as f:  # utf-8-sig: spreadsheet programs write a BOM
+        rows = [[c.strip() for c in row] for row in csv.reader(f)]
+    if not rows or rows[0][:3] != ["A", "B", "label"]:
+        raise UserError(f"'{path}' line 1: expected a header starting A,B,label")
+    pairs, scored = [], rows[0][3:5] == ["scoreA", "scoreB"]
+    for line, row in ((k, r) for k, r in enumerate(rows[1:], start=2) if r):
+        if len(row) < 3 or len(row) > len(rows[0]) or row[2] not in ("0", "1"):
+            raise UserError(f"'{path}' line {line}: expected {','.join(rows[0])} with label 0 or 1, got {','.join(row)}")
+        if unknown := [n for n in row[:2] if n not in index]:
+            raise UserError(f"'{path}' line {line}: demo '{unknown[0]}' is not a training demo (they are {', '.join(index)})")
+        if scored and any(s and float(s) != demos[index[n]].true_return for n, s in zip(row[:2], row[3:5])):
+            raise UserError(f"'{path}' line {line}: its scores are not the demo file's; the labels describe other demos")
+        pairs.append((index[row[0]], index[row[1]])[:: 1 if row[2] == "1" else -1])
+    if not pairs:
+        raise UserError(f"'{path}' holds no labelled pairs")
+    return np.array(pairs, np.int64)
+
+
+def label_agreement(labelled, true_returns):
+    """Share of labelled pairs whose preferred demo has the higher true return (paper App. F: 63-88 %); ties left out."""
+    worse, better = true_returns[labelled[:, 0]], true_returns[labelled[:, 1]]
+    return float(np.mean(better[worse != better] > worse[worse != better]))
 
 
 def check_inputs(args):
@@ -917,7 +994,24 @@ def check_inputs(args):
         raise UserError(f"demos from checkpoints {too_short} are shorter than --snippet-len {args.snippet_len}")
     if args.reward_model is not None:
         load_reward_model(args.reward_model, args.env, obs_dim)
+    if args.capture_video:
+        check_renderer(make_env(args.env, render_mode="rgb_array"))
     return obs_dim, act_dim, num_train, demos
+
+
+def check_renderer(make):
+    """Render one frame before any work (--capture-video), so that a renderer that cannot start costs no training."""
+    try:
+        with warnings.catch_warnings(), make() as env:
+            warnings.simplefilter("ignore")  # glfw warns before it fails
+            env.reset(seed=0)
+            env.render()
+    except Exception as e:
+        sys.unraisablehook = lambda _: None  # the half-made GL context fails again as it is freed; the run stops here
+        gl = os.environ.get("MUJOCO_GL")
+        raise UserError(
+            f"cannot render a frame ({type(e).__name__}) with MUJOCO_GL={gl}; without a display, set MUJOCO_GL=egl"
+        ) from None
 
 
 def make_run_dir(args):
