@@ -793,6 +793,9 @@ def run(args, make_envs=make_vector_env):
         f"{len(demos) - len(train_demos)} held-out episodes; ranking: {args.preferences or 'true score'}; "
         f"{'Enduro mode, ' if args.enduro_mode else ''}device {device}"
     )
+    agreement = label_agreement(np.array(ranked_pairs), scores) if args.preferences else None
+    if agreement is not None:
+        print(f"{args.preferences}: {len(ranked_pairs)} labelled pairs, agreement with the true ranking {agreement:.3f}")
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
 
@@ -844,6 +847,7 @@ def run(args, make_envs=make_vector_env):
         "num_demos": len(train_demos),
         "ranking": ranking,
         "preferences": args.preferences,
+        "label_agreement": agreement,
         "enduro_mode": args.enduro_mode,
         "mask": list(mask),
         "demos": {"best_return": float(scores.max()), "mean_return": float(scores.mean())},
@@ -1136,6 +1140,12 @@ def read_preferences(path, demos):
     if not pairs:
         raise UserError(f"'{path}' holds no labelled pairs")
     return pairs
+
+
+def label_agreement(labelled, true_returns):
+    """Share of labelled pairs whose preferred demo has the higher true return (paper App. F: 63-88 %); ties left out."""
+    worse, better = true_returns[labelled[:, 0]], true_returns[labelled[:, 1]]
+    return float(np.mean(better[worse != better] > worse[worse != better]))
 
 
 def check_ranking(train_demos, ranked_pairs, path):

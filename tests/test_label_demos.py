@@ -343,3 +343,13 @@ def test_bad_input_to_label_demos_is_one_line(tmp_path):
         assert result.returncode == 1 and len(lines) == 1 and expected in lines[0], (case, result.stderr)
         assert open(with_other_file).read() == before and not list(tmp_path.glob("*.clips")), case
     busy.close()
+
+
+@pytest.mark.parametrize("game", ["BeamRider", "Breakout", "Enduro", "Hero", "Pong", "Qbert", "Seaquest", "SpaceInvaders"])
+def test_the_twelve_demos_of_each_of_the_papers_atari_games_are_labelled_by_their_names(game):
+    path = os.path.join(REPO, "demos", f"{game}NoFrameskip-v4.npz")
+    env_id, demos = ld.read_demos(ld.Args(demos=path))
+    data, _ = ta.read_demo_arrays(path, env_id)
+    names = [str(n) for n, x in zip(data["episode_name"], data["episode_extrapolation"]) if not x]
+    assert env_id == f"{game}NoFrameskip-v4" and len(demos) == 12 and sorted(n for n, _ in demos) == sorted(names)
+    assert [s for _, s in demos] == sorted(s for _, s in demos)  # worst first, as trex_atari.py ranks them
