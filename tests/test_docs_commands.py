@@ -30,7 +30,7 @@ import types
 import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCRIPTS = ["trex_mujoco.py", "trex_atari.py", "gen_demos_ppo.py", "gail.py", "bco.py", "enjoy.py"] + sorted(
+SCRIPTS = ["trex_mujoco.py", "trex_atari.py", "gen_demos_ppo.py", "gail.py", "bco.py", "enjoy.py", "label_demos.py"] + sorted(
     os.path.relpath(p, REPO) for p in glob.glob(os.path.join(REPO, "benchmarks", "*.py"))
 )
 PAGES = sorted(
@@ -277,8 +277,9 @@ def test_linked_functions_exist():
     assert not bad, "\n".join(bad)
 
 
-# flags of other tools that the docs mention in prose: tensorboard, Slurm, the authors' code, the syntax note
+# flags of other tools that the docs mention in prose: tensorboard, Slurm, the authors' code, the syntax note, Chromium
 OTHER_FLAGS = {"--logdir", "--partition", "--account", "--time", "--gres", "--flag", "--no-flag", "--max", "--noise"}
+OTHER_FLAGS |= {"--headless", "--window-size", "--screenshot"}  # Chromium's, for the screenshot of docs/labelling.md
 
 
 def script_flags(module):
