@@ -47,6 +47,8 @@ PAPER = {
     ("Ant-v5", 2): (54.64, 7.34, 1.28, 26.56, 5.84),
 }
 METHODS = ("T-REX", "T-REX (time-ordered)", "BCO", "GAIL")  # in PAPER's order after the best demo
+STAGE_SIZES = {"HalfCheetah-v5": (9, 12, 24), "Hopper-v5": (9, 12, 18), "Ant-v5": (12, 40)}  # paper §5.1
+PAPER_GT = {"HalfCheetah-v5": 199.11, "Hopper-v5": 15.94, "Ant-v5": 182.23}  # paper Table 5, "Best w/ GT Reward"
 CURVE_WINDOW = 100_000  # an Atari run's learning_curve.json: its training games' means per this many agent steps
 
 
@@ -281,6 +283,12 @@ def table5(folders):
         + " | ".join(f"{best_demo[c]:.2f} / {PAPER.get(c, (float('nan'),))[0]:.2f}" for c in cells)
         + " |"
     )
+    gt = {cell: best_with_gt_reward(*cell, best_demo[cell]) for cell in cells}
+    print(
+        "| best w/ GT reward: the demonstrator's best trajectory, at its PPO steps (ours / paper) | "
+        + " | ".join(f"{gt[c]} / {PAPER_GT.get(c[0], float('nan')):.2f}" for c in cells)
+        + " |"
+    )
     for i, method in enumerate(METHODS):
         row = []
         for cell in cells:
@@ -323,6 +331,21 @@ def table5(folders):
             f"| {env} stage {stage}, {ranking} | {reward} | {rw['val_accuracy']:.3f} "
             f"| {rw['spearman_all']:.2f} / {rw['spearman_heldout']:.2f} | {distances} | {cost} |"
         )
+
+
+def best_with_gt_reward(env, stage, best_demo):
+    """The shipped demo file's best trajectory (PPO on the true reward), as "distance (PPO steps of its checkpoint)"
+    (gen_demos_ppo.py's MuJoCo PPO: 2,048 steps an update); "—" where the cell's runs learned from another file (its
+    best demo differs)."""
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "demos", f"{env}.npz")
+    if not os.path.exists(path) or env not in STAGE_SIZES:
+        return "—"
+    with np.load(path) as f:
+        distance, returns, checkpoint = f["traj_distance"], f["traj_return"], f["traj_checkpoint"]
+    if not np.isclose(distance[np.argsort(returns, kind="stable")[: STAGE_SIZES[env][stage - 1]]].max(), best_demo):
+        return "—"
+    best = int(np.argmax(distance))
+    return f"{distance[best]:.2f} ({int(checkpoint[best]) * 2048 / 1000:.0f}k)"
 
 
 def ablation(spec_path, folders):

@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from conftest import REPO, run_script
@@ -592,3 +593,16 @@ def test_policy_visualization_draws_a_strip_per_stage_demo_policy_and_other_demo
     result = run_script("benchmarks/policy_visualization.py", "--policies", str(policy), cwd=tmp_path)  # HalfCheetah's
     assert result.returncode == 1 and result.stderr.strip().endswith("is not a HalfCheetah-v5 policy")
     assert not (tmp_path / "policy_visualization.png").exists()
+
+
+def test_table5_best_with_gt_reward_is_the_demonstrators_best_trajectory_of_the_runs_demo_file(tmp_path):
+    with np.load(os.path.join(REPO, "demos", "Hopper-v5.npz")) as f:
+        stage1_best = float(f["traj_distance"][np.argsort(f["traj_return"], kind="stable")[:9]].max())
+    _results(tmp_path / "shipped", "a", policy={"distances": [1.0]}, demos={"best_distance": stage1_best})
+    _results(tmp_path / "other", "b", policy={"distances": [1.0]})  # best demo 2.0: another demo file
+    rows = []
+    for folder in ("shipped", "other"):
+        result = run_script("docs/collect_results.py", "--table5", str(tmp_path / folder), cwd=tmp_path)
+        assert result.returncode == 0, result.stderr
+        rows += [line for line in result.stdout.splitlines() if line.startswith("| best w/ GT reward")]
+    assert rows[0].endswith("| 13.83 (276k) / 15.94 |") and rows[1].endswith("| — / 15.94 |")
