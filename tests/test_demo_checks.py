@@ -68,14 +68,16 @@ def assert_one_line(result, expected, tmp_path):
         "meta_without_env",
     ],
 )
-@pytest.mark.parametrize("script", ["trex_mujoco.py", "bco.py", "gail.py", "enjoy.py"])
+@pytest.mark.parametrize("script", ["trex_mujoco.py", "bco.py", "gail.py", "enjoy.py", "label_demos.py"])
 def test_a_broken_mujoco_demo_file_is_refused_in_one_line(script, case, tmp_path):
     path, expected = mujoco_cases(tmp_path)[case]
-    env = [] if script == "enjoy.py" else ["--env", "Hopper-v5", "--run-name", "bad"]
+    tool = script in ("enjoy.py", "label_demos.py")  # no --env: they read it from the file
+    env = [] if tool else ["--env", "Hopper-v5", "--run-name", "bad"]
     extra = {"trex_mujoco.py": TINY, "bco.py": ["--iterations", "0"], "gail.py": ["--total-timesteps", "2048"]}
     result = run_main(script, *env, "--demos", path, *extra.get(script, []), cwd=tmp_path)
     assert_one_line(result, expected, tmp_path)
-    if script != "enjoy.py":
+    assert not list(tmp_path.glob("*.clips"))
+    if not tool:
         assert path in result.stderr.splitlines()[-1] and "gen_demos_ppo.py" in result.stderr
 
 
@@ -103,14 +105,14 @@ def atari_cases(tmp_path):
     "script, case",
     [
         (script, case)
-        for script in ("trex_atari.py", "bco.py", "gail.py", "enjoy.py")
+        for script in ("trex_atari.py", "bco.py", "gail.py", "enjoy.py", "label_demos.py")
         for case in ("past_the_end", "not_increasing", "a_seed_missing", "frames_without_meta")
         if (script, case) != ("gail.py", "frames_without_meta")  # gail.py refuses any frames form: it needs the actions
     ],
 )
 def test_a_broken_atari_demo_file_is_refused_in_one_line(script, case, tmp_path):
     path, expected = atari_cases(tmp_path)[case]
-    env = [] if script == "enjoy.py" else ["--env", "BreakoutNoFrameskip-v4", "--run-name", "bad"]
+    env = [] if script in ("enjoy.py", "label_demos.py") else ["--env", "BreakoutNoFrameskip-v4", "--run-name", "bad"]
     result = run_main(script, *env, "--demos", path, cwd=tmp_path)
     assert_one_line(result, expected, tmp_path)
     assert "None" not in result.stderr  # no "was made for None; pass --env None"
