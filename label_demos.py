@@ -13,6 +13,7 @@ Keys: a or Left (A better), b or Right (B better), n or Down (Not sure), u or Ba
 import csv
 import hashlib
 import http.server
+import io
 import itertools
 import json
 import os
@@ -127,7 +128,11 @@ class Labels:
         self.pairs = [(a, b) if rng.random() < 0.5 else (b, a) for a, b in pairs]  # (left: A, right: B)
         self.path, self.labeler, self.demo_file = args.out, args.labeler, file_sha256(args.demos)
         self.answers, self.history, self.lock = {}, [], threading.Lock()
-        for row in read_raw(self.path, self.demo_file, args.demos):
+        rows = read_raw(self.path, self.demo_file, args.demos)
+        if os.path.exists(self.path):  # a kill in mid-write leaves a torn last line: the label in flight, cut off
+            with open(self.path, "rb+") as f:
+                f.truncate(f.read().rfind(b"\n") + 1)
+        for row in rows:
             if row["labeler"] == self.labeler:
                 self.apply(row)
 
@@ -167,7 +172,8 @@ def read_raw(path, demo_file, demos_path):
     if not os.path.exists(path):
         return []
     with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+        text = f.read()
+    rows = list(csv.DictReader(io.StringIO(text[: text.rfind("\n") + 1])))  # without a torn last line
     if rows and list(rows[0]) != RAW_COLUMNS:
         raise tm.UserError(f"'{path}' is not a raw labels file of label_demos.py (columns {', '.join(RAW_COLUMNS)})")
     if other := {r["demo_file"] for r in rows} - {demo_file}:

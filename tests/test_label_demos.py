@@ -141,6 +141,8 @@ def test_a_kill_9_loses_no_label_and_a_restart_never_asks_a_labelled_pair_again(
         assert call(server, "/api/label", {"pair": pair, "choice": choice})[0] == 200
     server.kill()
     assert len(raw_rows(server.out)) == 5
+    with open(server.out, "a") as f:
+        f.write("1766.5,labeler,0a1b")  # what a kill in the middle of a write would leave: a torn line
     server = Server(tmp_path, BREAKOUT)  # the same command again
     state = call(server, "/api/state")[1]
     assert state["done"] == 5 and state["total"] == 66 and state["pair"] not in asked
@@ -148,7 +150,7 @@ def test_a_kill_9_loses_no_label_and_a_restart_never_asks_a_labelled_pair_again(
         asked.append(state["pair"])
         state = call(server, "/api/label", {"pair": state["pair"], "choice": "A"})[1]
     server.kill(signal.SIGTERM)
-    rows = raw_rows(server.out)
+    rows = raw_rows(server.out)  # the torn line is gone, every row whole
     assert sorted(asked) == list(range(66)) and len({r["pair"] for r in rows}) == len(rows) == 66
     names = {n for n, _ in ld.read_demos(ld.Args(demos=BREAKOUT))[1]}
     assert {r["left"] for r in rows} | {r["right"] for r in rows} == names
