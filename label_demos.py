@@ -69,8 +69,8 @@ class Args:
 
 # ---- the demos and their clips ----
 def read_demos(args):
-    """(env id, [(name, true score)], index by rank for enjoy.py) of the demos to label: MuJoCo the stage's worst N, named
-    by checkpoint as trex_mujoco.py --preferences names them; Atari the demos (not the extrapolation set) by episode name."""
+    """(env id, [(name, true score)], worst first) of the demos to label: MuJoCo the stage's worst N, named by checkpoint
+    as trex_mujoco.py --preferences names them; Atari the demos (not the extrapolation set) by their episode names."""
     if not os.path.exists(args.demos):
         raise tm.UserError(f"demo file '{args.demos}' not found; make one with: python gen_demos_ppo.py --env ENV")
     env_id = enjoy.demo_env_id(args.demos)
@@ -97,8 +97,8 @@ def render_clips(args, env_id, demos, folder):
     for rank, (name, _) in enumerate(demos):
         path = os.path.join(folder, f"{name}.jpg")
         manifest = path + ".json"
-        if os.path.exists(manifest) and json.load(open(manifest)).get("settings") == settings:
-            layouts[name] = json.load(open(manifest))
+        if os.path.exists(manifest) and (layout := json.load(open(manifest))).get("settings") == settings:
+            layouts[name] = layout
             continue
         print(f"rendering demo {rank + 1} of {len(demos)} ...", flush=True)
         clip = enjoy.play_demo(args.demos, env_id, SimpleNamespace(**vars(args), trajectory=rank))
