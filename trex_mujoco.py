@@ -932,6 +932,8 @@ def read_preferences(path, demos):
     """A preferences CSV (the form trex_atari.py reads, paper App. F) on these demos: (P, 2) (worse, better) indices.
     Where it carries scoreA/scoreB, they must be the demo file's true returns of those demos."""
     index = {demo_name(d): i for i, d in enumerate(demos)}
+    if len(index) < len(demos):
+        raise UserError("two training demos share a checkpoint, so a preferences CSV cannot name them apart")
     if not os.path.exists(path):
         raise UserError(f"preferences file '{path}' not found; make one with label_demos.py")
     with open(path, newline="", encoding="utf-8-sig") as f:  # utf-8-sig: spreadsheet programs write a BOM

@@ -2,6 +2,7 @@
 bad requests, a kill -9 in the middle of labelling, the resolved CSV (paper App. F) and --preferences reading it."""
 
 import csv
+import dataclasses
 import json
 import os
 import shutil
@@ -355,3 +356,10 @@ def test_the_twelve_demos_of_each_of_the_papers_atari_games_are_labelled_by_thei
     names = [str(n) for n, x in zip(data["episode_name"], data["episode_extrapolation"]) if not x]
     assert env_id == f"{game}NoFrameskip-v4" and len(demos) == 12 and sorted(n for n, _ in demos) == sorted(names)
     assert [s for _, s in demos] == sorted(s for _, s in demos)  # worst first, as trex_atari.py ranks them
+
+
+def test_trex_mujoco_refuses_labels_when_two_demos_share_a_checkpoint_name():
+    demos = tm.load_demos(HOPPER, "Hopper-v5")[:3]
+    demos[1] = dataclasses.replace(demos[1], checkpoint=demos[0].checkpoint)
+    with pytest.raises(tm.UserError, match="two training demos share a checkpoint"):
+        tm.read_preferences("unused.csv", demos)
