@@ -194,12 +194,17 @@ def page_says(browser, script):
     return webdriver(port, "POST", f"{session}/execute/sync", {"script": script, "args": []})
 
 
-def wait_for(browser, text):
-    for _ in range(100):
-        if text in page_says(browser, "return document.getElementById('progress-text').textContent"):
+def wait_until(browser, script, what):
+    """Poll the page for up to 20 s until the script returns something true (the page redraws and loads clips async)."""
+    for _ in range(200):
+        if page_says(browser, script):
             return
         time.sleep(0.1)
-    raise AssertionError(f"the page never said {text!r}")
+    raise AssertionError(f"the page never {what}")
+
+
+def wait_for(browser, text):
+    wait_until(browser, f"return document.getElementById('progress-text').textContent.includes({text!r})", f"said {text!r}")
 
 
 def test_the_page_in_chromium_labels_by_click_and_by_key_and_undoes(server, browser):
@@ -217,8 +222,9 @@ def test_the_page_in_chromium_labels_by_click_and_by_key_and_undoes(server, brow
     pairs = ld.Labels(ld.Args(demos=HOPPER, out=str(server.out) + ".none"), ld.read_demos(ld.Args(demos=HOPPER))[1]).pairs
     assert [r["choice"] for r in rows] == ["left", "right", "not_sure", "undo"]
     assert [(r["left"], r["right"]) for r in rows] == [pairs[0], pairs[1], pairs[2], pairs[2]]
-    drawn = "const c = document.getElementById('A'); return c.getContext('2d').getImageData(0, 0, c.width, c.height).data"
-    assert max(page_says(browser, drawn)) > 0  # the clip is drawn on the canvas
+    drawn = "const c = document.getElementById('A'), d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;"
+    drawn += " return d.some(v => v > 0)"
+    wait_until(browser, drawn, "drew the clip on the canvas")
     assert page_says(browser, "return document.getElementById('progress').value") == 2
 
 
