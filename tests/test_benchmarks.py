@@ -606,3 +606,17 @@ def test_table5_best_with_gt_reward_is_the_demonstrators_best_trajectory_of_the_
         assert result.returncode == 0, result.stderr
         rows += [line for line in result.stdout.splitlines() if line.startswith("| best w/ GT reward")]
     assert rows[0].endswith("| 13.83 (276k) / 15.94 |") and rows[1].endswith("| — / 15.94 |")
+
+
+# ---- benchmarks/select_by_learned_return.py ----
+def test_select_by_learned_return_chooses_the_committed_hop_over_a_dive_on_their_reward_and_names_a_bad_folder(tmp_path):
+    levers = os.path.join(REPO, "docs", "results", "hopper_levers")
+    hop, dive = (os.path.join(levers, f"Hopper-v5__trex__s1__gt__r1__ppo1{lever}") for lever in ("", "__centre"))
+    reward = ["--reward-model", os.path.join(levers, "Hopper-v5__trex__s1__gt__r1", "reward_model.pt"), "--episodes", "2"]
+    result = run_script("benchmarks/select_by_learned_return.py", dive, hop, *reward, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    *rows, choice = [json.loads(line) for line in result.stdout.splitlines()]
+    assert choice["chosen"] == hop and choice["chose_the_farthest"] and choice["k"] == 2
+    assert rows[1]["learned_return"] > 3 * rows[0]["learned_return"] and rows[0]["mean_episode_length"] < 200  # a dive
+    result = run_script("benchmarks/select_by_learned_return.py", hop, str(tmp_path), *reward, cwd=tmp_path)
+    assert result.returncode == 1 and result.stderr.strip().splitlines()[-1].startswith(f"error: {tmp_path} has no results")

@@ -1,0 +1,89 @@
+"""Choose among K trex_mujoco.py PPO runs on one reward by their learned return, as a user without the true reward could:
+each run's policy.pt rolls out --episodes stochastic episodes (seeds apart from the evaluation's), each scored by the
+sum of r_hat per state (mean_k r_k / std_k, the scale of the reward evaluation's predicted returns), and the run with
+the highest mean is chosen. Prints one JSON line per run and one for the choice, with the runs' evaluated distances from
+their results.json, which the choice never reads. A different protocol from the paper's mean over runs: it costs K PPO
+runs per reported run.
+
+    python benchmarks/select_by_learned_return.py runs/RUN_A runs/RUN_B runs/RUN_C --reward-model runs/REWARD/reward_model.pt
+"""
+
+import json
+import os
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import trex_mujoco as tm  # noqa: E402
+
+SELECT_SEED_OFFSET = 29  # the rollouts' env seeds: seed * 1000 + 29 + episode, apart from the evaluation's + 17
+
+
+@dataclass
+class Args:
+    runs: tyro.conf.Positional[list[str]]
+    """run folders of PPO on the same reward, each with policy.pt and results.json"""
+    reward_model: str = "runs/reward_model.pt"
+    """the reward they trained on (a reward run's reward_model.pt)"""
+    episodes: int = 5
+    """rollouts per run"""
+
+
+def learned_return(ensemble, policy, env_id, episodes, seed):
+    """Mean over episodes of the summed r_hat per state of a policy.pt's stochastic rollouts, and their mean length."""
+    env = tm.make_env(env_id)()
+    agent, obs_rms = tm.Agent(env.observation_space.shape[0], env.action_space.shape[0]), tm.RunningMeanStd()
+    agent.load_state_dict(policy["agent"])
+    obs_rms.load_state_dict(policy["obs_rms"])
+    generator, sums, lengths = torch.Generator().manual_seed(seed), [], []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed * 1000 + SELECT_SEED_OFFSET + ep)
+        states, done = [], False
+        while not done:
+            with torch.inference_mode():
+                mean = agent.actor_mean(torch.as_tensor(obs_rms.normalize(obs[None]), dtype=torch.float32))
+                action = (mean + agent.actor_logstd.exp() * torch.randn(mean.shape, generator=generator)).numpy()[0]
+            obs, _, terminated, truncated, _ = env.step(np.clip(action, env.action_space.low, env.action_space.high))
+            states.append(obs)
+            done = terminated or truncated
+        sums.append(float(tm.normalised_reward(ensemble, np.asarray(states, np.float32)).sum()))
+        lengths.append(len(states))
+    env.close()
+    return float(np.mean(sums)), float(np.mean(lengths))
+
+
+def main():
+    tm.silence_settotalmass_warning()
+    args = tyro.cli(Args)
+    rows = []
+    try:
+        for run in args.runs:
+            results_path, policy_path = os.path.join(run, "results.json"), os.path.join(run, "policy.pt")
+            if not (os.path.isfile(results_path) and os.path.isfile(policy_path)):
+                raise tm.UserError(f"{run} has no results.json and policy.pt; pass finished trex_mujoco.py run folders")
+            with open(results_path) as f:
+                results = json.load(f)
+            policy = torch.load(policy_path, map_location="cpu", weights_only=False)
+            ensemble = tm.load_reward_model(args.reward_model, results["env"], policy["agent"]["critic.0.weight"].shape[1])
+            value, length = learned_return(ensemble, policy, results["env"], args.episodes, results["seed"])
+            row = {"run": run, "seed": results["seed"], "learned_return": value, "mean_episode_length": length,
+                   "distance": results["policy"]["mean_distance"],
+                   "best_demo_distance": results["demos"]["best_distance"]}  # fmt: skip
+            rows.append(row)
+            print(json.dumps(row))
+    except tm.UserError as e:
+        sys.exit(f"error: {e}")
+    chosen = max(rows, key=lambda r: r["learned_return"])
+    best = max(rows, key=lambda r: r["distance"])
+    print(json.dumps({"chosen": chosen["run"], "distance": chosen["distance"], "k": len(rows),
+                      "mean_distance_of_runs": float(np.mean([r["distance"] for r in rows])),
+                      "chose_the_farthest": chosen is best, "reward_model": args.reward_model,
+                      "command": "python " + " ".join(sys.argv)}))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
