@@ -6,6 +6,7 @@ upright, at least 80 % of all trajectories upright, and a trajectory beyond the 
 the first checkpoint whose demo is upright on, and a trajectory beyond the last stage's best demo.
 
     python benchmarks/demo_gait.py --env HalfCheetah-v5 --out docs/results/demo_gait/HalfCheetah-v5.json
+    python benchmarks/demo_gait.py --env HalfCheetah-v5 --policies runs/*/policy.pt   # the gait of PPO policies instead
 """
 
 import hashlib
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+import torch
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -34,6 +36,10 @@ class Args:
     """demo file (None: the shipped demos/<env>.npz)"""
     out: Optional[str] = None
     """results.json to write (None: print only)"""
+    policies: tuple[str, ...] = ()
+    """trex_mujoco.py policy.pt files: the gait of each one's evaluation rollouts instead of the demo file's"""
+    seed: int = 1
+    """with --policies: the runs' --seed, whose evaluation env seeds (seed * 1000 + 17 + episode) the rollouts reuse"""
 
 
 def cos_tilt(env_id, obs):
@@ -44,10 +50,42 @@ def cos_tilt(env_id, obs):
     return np.cos(obs[:, 1])
 
 
+def policy_gait(env_id, path, episodes, seed):
+    """Distance, mean cos tilt and forward velocity of a saved policy's stochastic rollouts, as trex_mujoco.py evaluates."""
+    policy = torch.load(path, map_location="cpu", weights_only=False)
+    env = tm.make_env(env_id)()
+    agent, obs_rms = tm.Agent(env.observation_space.shape[0], env.action_space.shape[0]), tm.RunningMeanStd()
+    agent.load_state_dict(policy["agent"])
+    obs_rms.load_state_dict(policy["obs_rms"])
+    generator, states, distances = torch.Generator().manual_seed(seed), [], []
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        done = False
+        while not done:
+            with torch.inference_mode():
+                mean = agent.actor_mean(torch.as_tensor(obs_rms.normalize(obs[None]), dtype=torch.float32))
+                action = (mean + agent.actor_logstd.exp() * torch.randn(mean.shape, generator=generator)).numpy()[0]
+            obs, _, terminated, truncated, info = env.step(np.clip(action, env.action_space.low, env.action_space.high))
+            states.append(obs)
+            done = terminated or truncated
+        distances.append(float(info["x_position"]))
+    env.close()
+    states = np.asarray(states)
+    return {"policy": path, "distance": float(np.mean(distances)), "cos_tilt": float(cos_tilt(env_id, states).mean()),
+            "forward_velocity": float(states[:, X_VEL[env_id]].mean())}  # fmt: skip
+
+
 def main():
     args = tyro.cli(Args)
     if args.env not in X_VEL:
         sys.exit(f"error: gait is defined for {', '.join(X_VEL)}, not {args.env}")
+    for path in args.policies:
+        if not os.path.isfile(path):
+            sys.exit(f"error: no policy file '{path}'; pass a trex_mujoco.py run's policy.pt")
+        r = policy_gait(args.env, path, 5, args.seed * 1000 + tm.EVAL_SEED_OFFSET)
+        print(f"{path}  distance {r['distance']:6.1f}  cos {r['cos_tilt']:5.2f}  velocity {r['forward_velocity']:5.2f}")
+    if args.policies:
+        return
     path = args.demos or os.path.join(tm.REPO_DIR, "demos", f"{args.env}.npz")
     try:
         demos = tm.load_demos(path, args.env)  # ranked by true return, worst first

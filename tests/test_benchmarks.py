@@ -575,6 +575,20 @@ def test_demo_gait_finds_a_flipped_stage_best_demo_and_fails_the_rule(tmp_path):
     assert flipped["rule"]["upright_share"] == 40 / 41 and flipped["demos_sha256"] != ok["demos_sha256"]
 
 
+def test_demo_gait_of_policies_replays_their_evaluation_and_tells_a_crawl_on_the_back_from_an_upright_run(tmp_path):
+    folder = os.path.join(REPO, "docs", "results", "halfcheetah_seed2")
+    for run, seed, upright in [("HalfCheetah-v5__trex__s1__gt__1", 1, False), ("HalfCheetah-v5__trex__s2__gt__2", 2, True)]:
+        policy = os.path.join(folder, run, "policy.pt")
+        result = run_script("benchmarks/demo_gait.py", "--policies", policy, "--seed", str(seed), cwd=tmp_path)
+        assert result.returncode == 0, result.stderr
+        distance, cos = (float(result.stdout.split(word)[1].split()[0]) for word in (" distance ", " cos "))
+        with open(os.path.join(folder, run, "results.json")) as f:
+            assert distance == pytest.approx(json.load(f)["policy"]["mean_distance"], abs=0.05)  # printed to 0.1
+        assert (cos >= 0.5) == upright and abs(cos) > 0.9
+    result = run_script("benchmarks/demo_gait.py", "--policies", "nowhere.pt", cwd=tmp_path)
+    assert result.returncode == 1 and "no policy file 'nowhere.pt'" in result.stderr
+
+
 def test_policy_visualization_draws_a_strip_per_stage_demo_policy_and_other_demo(tmp_path):
     from PIL import Image
 
