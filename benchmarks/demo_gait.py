@@ -50,17 +50,18 @@ def cos_tilt(env_id, obs):
     return np.cos(obs[:, 1])
 
 
-def policy_gait(env_id, path, episodes, seed):
-    """Distance, mean cos tilt and forward velocity of a saved policy's stochastic rollouts, as trex_mujoco.py evaluates."""
+def policy_rollouts(env_id, path, episodes, seed):
+    """The states of each of a saved policy.pt's stochastic rollouts and their final x positions, as trex_mujoco.py
+    evaluates: env seeds seed + episode, action noise from a generator seeded with seed."""
     policy = torch.load(path, map_location="cpu", weights_only=False)
     env = tm.make_env(env_id)()
     agent, obs_rms = tm.Agent(env.observation_space.shape[0], env.action_space.shape[0]), tm.RunningMeanStd()
     agent.load_state_dict(policy["agent"])
     obs_rms.load_state_dict(policy["obs_rms"])
-    generator, states, distances = torch.Generator().manual_seed(seed), [], []
+    generator, rollouts, distances = torch.Generator().manual_seed(seed), [], []
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
-        done = False
+        states, done = [], False
         while not done:
             with torch.inference_mode():
                 mean = agent.actor_mean(torch.as_tensor(obs_rms.normalize(obs[None]), dtype=torch.float32))
@@ -68,9 +69,16 @@ def policy_gait(env_id, path, episodes, seed):
             obs, _, terminated, truncated, info = env.step(np.clip(action, env.action_space.low, env.action_space.high))
             states.append(obs)
             done = terminated or truncated
+        rollouts.append(np.asarray(states, np.float32))
         distances.append(float(info["x_position"]))
     env.close()
-    states = np.asarray(states)
+    return rollouts, distances
+
+
+def policy_gait(env_id, path, episodes, seed):
+    """Distance, mean cos tilt and forward velocity of a saved policy's evaluation rollouts."""
+    rollouts, distances = policy_rollouts(env_id, path, episodes, seed)
+    states = np.concatenate(rollouts)
     return {"policy": path, "distance": float(np.mean(distances)), "cos_tilt": float(cos_tilt(env_id, states).mean()),
             "forward_velocity": float(states[:, X_VEL[env_id]].mean())}  # fmt: skip
 

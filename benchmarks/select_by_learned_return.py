@@ -14,13 +14,14 @@ import sys
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from demo_gait import policy_rollouts  # noqa: E402
+
 import trex_mujoco as tm  # noqa: E402
 
-SELECT_SEED_OFFSET = 29  # the rollouts' env seeds: seed * 1000 + 29 + episode, apart from the evaluation's + 17
+SELECT_SEED_OFFSET = 29  # the rollouts' seeds: seed * 1000 + 29 (+ episode), apart from the evaluation's + 17
 
 
 @dataclass
@@ -33,27 +34,11 @@ class Args:
     """rollouts per run"""
 
 
-def learned_return(ensemble, policy, env_id, episodes, seed):
+def learned_return(ensemble, policy_path, env_id, episodes, seed):
     """Mean over episodes of the summed r_hat per state of a policy.pt's stochastic rollouts, and their mean length."""
-    env = tm.make_env(env_id)()
-    agent, obs_rms = tm.Agent(env.observation_space.shape[0], env.action_space.shape[0]), tm.RunningMeanStd()
-    agent.load_state_dict(policy["agent"])
-    obs_rms.load_state_dict(policy["obs_rms"])
-    generator, sums, lengths = torch.Generator().manual_seed(seed), [], []
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=seed * 1000 + SELECT_SEED_OFFSET + ep)
-        states, done = [], False
-        while not done:
-            with torch.inference_mode():
-                mean = agent.actor_mean(torch.as_tensor(obs_rms.normalize(obs[None]), dtype=torch.float32))
-                action = (mean + agent.actor_logstd.exp() * torch.randn(mean.shape, generator=generator)).numpy()[0]
-            obs, _, terminated, truncated, _ = env.step(np.clip(action, env.action_space.low, env.action_space.high))
-            states.append(obs)
-            done = terminated or truncated
-        sums.append(float(tm.normalised_reward(ensemble, np.asarray(states, np.float32)).sum()))
-        lengths.append(len(states))
-    env.close()
-    return float(np.mean(sums)), float(np.mean(lengths))
+    rollouts, _ = policy_rollouts(env_id, policy_path, episodes, seed * 1000 + SELECT_SEED_OFFSET)
+    sums = [float(tm.normalised_reward(ensemble, states).sum()) for states in rollouts]
+    return float(np.mean(sums)), float(np.mean([len(states) for states in rollouts]))
 
 
 def main():
@@ -67,9 +52,10 @@ def main():
                 raise tm.UserError(f"{run} has no results.json and policy.pt; pass finished trex_mujoco.py run folders")
             with open(results_path) as f:
                 results = json.load(f)
-            policy = torch.load(policy_path, map_location="cpu", weights_only=False)
-            ensemble = tm.load_reward_model(args.reward_model, results["env"], policy["agent"]["critic.0.weight"].shape[1])
-            value, length = learned_return(ensemble, policy, results["env"], args.episodes, results["seed"])
+            env = tm.make_env(results["env"])()
+            ensemble = tm.load_reward_model(args.reward_model, results["env"], env.observation_space.shape[0])
+            env.close()
+            value, length = learned_return(ensemble, policy_path, results["env"], args.episodes, results["seed"])
             row = {"run": run, "seed": results["seed"], "learned_return": value, "mean_episode_length": length,
                    "distance": results["policy"]["mean_distance"],
                    "best_demo_distance": results["demos"]["best_distance"]}  # fmt: skip
