@@ -21,6 +21,8 @@ import torch
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from table5_diagnose import rollout  # noqa: E402
+
 import trex_mujoco as tm  # noqa: E402
 
 UPRIGHT_COS, UPRIGHT_SHARE = 0.5, 0.8
@@ -37,9 +39,8 @@ class Args:
     out: Optional[str] = None
     """results.json to write (None: print only)"""
     policies: tuple[str, ...] = ()
-    """trex_mujoco.py policy.pt files: the gait of each one's evaluation rollouts instead of the demo file's"""
-    seed: int = 1
-    """with --policies: the runs' --seed, whose evaluation env seeds (seed * 1000 + 17 + episode) the rollouts reuse"""
+    """trex_mujoco.py runs' policy.pt files: the gait of each one's evaluation rollouts (the seed and episode count of
+    the results.json beside it) instead of the demo file's"""
 
 
 def cos_tilt(env_id, obs):
@@ -50,36 +51,23 @@ def cos_tilt(env_id, obs):
     return np.cos(obs[:, 1])
 
 
-def policy_rollouts(env_id, path, episodes, seed):
-    """The states of each of a saved policy.pt's stochastic rollouts and their final x positions, as trex_mujoco.py
-    evaluates: env seeds seed + episode, action noise from a generator seeded with seed."""
-    policy = torch.load(path, map_location="cpu", weights_only=False)
-    env = tm.make_env(env_id)()
-    agent, obs_rms = tm.Agent(env.observation_space.shape[0], env.action_space.shape[0]), tm.RunningMeanStd()
-    agent.load_state_dict(policy["agent"])
-    obs_rms.load_state_dict(policy["obs_rms"])
-    generator, rollouts, distances = torch.Generator().manual_seed(seed), [], []
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=seed + ep)
-        states, done = [], False
-        while not done:
-            with torch.inference_mode():
-                mean = agent.actor_mean(torch.as_tensor(obs_rms.normalize(obs[None]), dtype=torch.float32))
-                action = (mean + agent.actor_logstd.exp() * torch.randn(mean.shape, generator=generator)).numpy()[0]
-            obs, _, terminated, truncated, info = env.step(np.clip(action, env.action_space.low, env.action_space.high))
-            states.append(obs)
-            done = terminated or truncated
-        rollouts.append(np.asarray(states, np.float32))
-        distances.append(float(info["x_position"]))
-    env.close()
-    return rollouts, distances
+def load_policy(path):
+    """A trex_mujoco.py policy.pt as (agent, obs_rms)."""
+    saved = torch.load(path, map_location="cpu", weights_only=False)
+    weights = saved["agent"]
+    agent = tm.Agent(weights["actor_mean.0.weight"].shape[1], weights["actor_mean.4.weight"].shape[0])
+    agent.load_state_dict(weights)
+    obs_rms = tm.RunningMeanStd()
+    obs_rms.load_state_dict(saved["obs_rms"])
+    return agent, obs_rms
 
 
 def policy_gait(env_id, path, episodes, seed):
     """Distance, mean cos tilt and forward velocity of a saved policy's evaluation rollouts."""
-    rollouts, distances = policy_rollouts(env_id, path, episodes, seed)
-    states = np.concatenate(rollouts)
-    return {"policy": path, "distance": float(np.mean(distances)), "cos_tilt": float(cos_tilt(env_id, states).mean()),
+    episodes = rollout(*load_policy(path), env_id, episodes, seed)
+    states = np.concatenate([ep["obs"] for ep in episodes])
+    return {"policy": path, "distance": float(np.mean([ep["distance"] for ep in episodes])),
+            "cos_tilt": float(cos_tilt(env_id, states).mean()),
             "forward_velocity": float(states[:, X_VEL[env_id]].mean())}  # fmt: skip
 
 
@@ -87,10 +75,14 @@ def main():
     args = tyro.cli(Args)
     if args.env not in X_VEL:
         sys.exit(f"error: gait is defined for {', '.join(X_VEL)}, not {args.env}")
-    for path in args.policies:
-        if not os.path.isfile(path):
-            sys.exit(f"error: no policy file '{path}'; pass a trex_mujoco.py run's policy.pt")
-        r = policy_gait(args.env, path, 5, args.seed * 1000 + tm.EVAL_SEED_OFFSET)
+    runs = [os.path.join(os.path.dirname(path), "results.json") for path in args.policies]
+    for path, results in zip(args.policies, runs):
+        if not (os.path.isfile(path) and os.path.isfile(results)):
+            sys.exit(f"error: no policy file '{path}' with a results.json beside it; pass a trex_mujoco.py run's policy.pt")
+    for path, results in zip(args.policies, runs):
+        with open(results) as f:
+            run = json.load(f)
+        r = policy_gait(args.env, path, run["policy"]["episodes"], run["seed"] * 1000 + tm.EVAL_SEED_OFFSET)
         print(f"{path}  distance {r['distance']:6.1f}  cos {r['cos_tilt']:5.2f}  velocity {r['forward_velocity']:5.2f}")
     if args.policies:
         return

@@ -17,7 +17,8 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from demo_gait import policy_rollouts  # noqa: E402
+from demo_gait import load_policy  # noqa: E402
+from table5_diagnose import rollout  # noqa: E402
 
 import trex_mujoco as tm  # noqa: E402
 
@@ -34,11 +35,11 @@ class Args:
     """rollouts per run"""
 
 
-def learned_return(ensemble, policy_path, env_id, episodes, seed):
-    """Mean over episodes of the summed r_hat per state of a policy.pt's stochastic rollouts, and their mean length."""
-    rollouts, _ = policy_rollouts(env_id, policy_path, episodes, seed * 1000 + SELECT_SEED_OFFSET)
-    sums = [float(tm.normalised_reward(ensemble, states).sum()) for states in rollouts]
-    return float(np.mean(sums)), float(np.mean([len(states) for states in rollouts]))
+def learned_return(ensemble, agent, obs_rms, env_id, episodes, seed):
+    """Mean over episodes of the summed r_hat per state of a policy's stochastic rollouts, and their mean length."""
+    episodes = rollout(agent, obs_rms, env_id, episodes, seed * 1000 + SELECT_SEED_OFFSET)
+    sums = [float(tm.normalised_reward(ensemble, ep["obs"]).sum()) for ep in episodes]
+    return float(np.mean(sums)), float(np.mean([len(ep["obs"]) for ep in episodes]))
 
 
 def main():
@@ -52,10 +53,9 @@ def main():
                 raise tm.UserError(f"{run} has no results.json and policy.pt; pass finished trex_mujoco.py run folders")
             with open(results_path) as f:
                 results = json.load(f)
-            env = tm.make_env(results["env"])()
-            ensemble = tm.load_reward_model(args.reward_model, results["env"], env.observation_space.shape[0])
-            env.close()
-            value, length = learned_return(ensemble, policy_path, results["env"], args.episodes, results["seed"])
+            agent, obs_rms = load_policy(policy_path)
+            ensemble = tm.load_reward_model(args.reward_model, results["env"], agent.actor_mean[0].in_features)
+            value, length = learned_return(ensemble, agent, obs_rms, results["env"], args.episodes, results["seed"])
             row = {"run": run, "seed": results["seed"], "learned_return": value, "mean_episode_length": length,
                    "distance": results["policy"]["mean_distance"],
                    "best_demo_distance": results["demos"]["best_distance"]}  # fmt: skip

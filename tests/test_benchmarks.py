@@ -1,6 +1,7 @@
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -577,16 +578,18 @@ def test_demo_gait_finds_a_flipped_stage_best_demo_and_fails_the_rule(tmp_path):
 
 def test_demo_gait_of_policies_replays_their_evaluation_and_tells_a_crawl_on_the_back_from_an_upright_run(tmp_path):
     folder = os.path.join(REPO, "docs", "results", "halfcheetah_seed2")
-    for run, seed, upright in [("HalfCheetah-v5__trex__s1__gt__1", 1, False), ("HalfCheetah-v5__trex__s2__gt__2", 2, True)]:
-        policy = os.path.join(folder, run, "policy.pt")
-        result = run_script("benchmarks/demo_gait.py", "--policies", policy, "--seed", str(seed), cwd=tmp_path)
-        assert result.returncode == 0, result.stderr
-        distance, cos = (float(result.stdout.split(word)[1].split()[0]) for word in (" distance ", " cos "))
+    runs = {"HalfCheetah-v5__trex__s1__gt__1": False, "HalfCheetah-v5__trex__s2__gt__2": True}  # seeds 1 and 2: upright?
+    policies = [os.path.join(folder, run, "policy.pt") for run in runs]
+    result = run_script("benchmarks/demo_gait.py", "--policies", *policies, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    for line, (run, upright) in zip(result.stdout.splitlines(), runs.items(), strict=True):
+        distance, cos = (float(line.split(word)[1].split()[0]) for word in (" distance ", " cos "))
         with open(os.path.join(folder, run, "results.json")) as f:
             assert distance == pytest.approx(json.load(f)["policy"]["mean_distance"], abs=0.05)  # printed to 0.1
         assert (cos >= 0.5) == upright and abs(cos) > 0.9
-    result = run_script("benchmarks/demo_gait.py", "--policies", "nowhere.pt", cwd=tmp_path)
-    assert result.returncode == 1 and "no policy file 'nowhere.pt'" in result.stderr
+    shutil.copy(policies[0], tmp_path / "policy.pt")  # no results.json beside it: no seed to replay
+    result = run_script("benchmarks/demo_gait.py", "--policies", policies[1], "policy.pt", cwd=tmp_path)
+    assert result.returncode == 1 and result.stdout == "" and "no policy file 'policy.pt' with a results.json" in result.stderr
 
 
 def test_policy_visualization_draws_a_strip_per_stage_demo_policy_and_other_demo(tmp_path):
