@@ -1,9 +1,9 @@
 """Choose among K trex_mujoco.py PPO runs on one reward by their learned return, as a user without the true reward could:
 each run's policy.pt rolls out --episodes stochastic episodes (seeds apart from the evaluation's), each scored by the
 sum of r_hat per state (mean_k r_k / std_k, the scale of the reward evaluation's predicted returns), and the run with
-the highest mean is chosen. Prints one JSON line per run and one for the choice, with the runs' evaluated distances from
-their results.json, which the choice never reads. A different protocol from the paper's mean over runs: it costs K PPO
-runs per reported run.
+the highest mean is chosen; --mean-action rolls out each policy's mean action instead of its Gaussian samples. Prints
+one JSON line per run and one for the choice, with the runs' evaluated distances from their results.json, which the
+choice never reads. A different protocol from the paper's mean over runs: it costs K PPO runs per reported run.
 
     python benchmarks/select_by_learned_return.py runs/RUN_A runs/RUN_B runs/RUN_C --reward-model runs/REWARD/reward_model.pt
 """
@@ -33,11 +33,13 @@ class Args:
     """the reward they trained on (a reward run's reward_model.pt)"""
     episodes: int = 5
     """rollouts per run"""
+    mean_action: bool = False
+    """roll out each policy's mean action (what it has learned) instead of sampling its Gaussian (how it explored)"""
 
 
-def learned_return(ensemble, agent, obs_rms, env_id, episodes, seed):
-    """Mean over episodes of the summed r_hat per state of a policy's stochastic rollouts, and their mean length."""
-    episodes = rollout(agent, obs_rms, env_id, episodes, seed * 1000 + SELECT_SEED_OFFSET)
+def learned_return(ensemble, agent, obs_rms, env_id, episodes, seed, mean_action):
+    """Mean over episodes of the summed r_hat per state of a policy's rollouts, and their mean length."""
+    episodes = rollout(agent, obs_rms, env_id, episodes, seed * 1000 + SELECT_SEED_OFFSET, mean_action)
     sums = [float(tm.normalised_reward(ensemble, ep["obs"]).sum()) for ep in episodes]
     return float(np.mean(sums)), float(np.mean([len(ep["obs"]) for ep in episodes]))
 
@@ -55,7 +57,9 @@ def main():
                 results = json.load(f)
             agent, obs_rms = load_policy(policy_path)
             ensemble = tm.load_reward_model(args.reward_model, results["env"], agent.actor_mean[0].in_features)
-            value, length = learned_return(ensemble, agent, obs_rms, results["env"], args.episodes, results["seed"])
+            value, length = learned_return(
+                ensemble, agent, obs_rms, results["env"], args.episodes, results["seed"], args.mean_action
+            )
             row = {"run": run, "seed": results["seed"], "learned_return": value, "mean_episode_length": length,
                    "distance": results["policy"]["mean_distance"],
                    "best_demo_distance": results["demos"]["best_distance"]}  # fmt: skip
@@ -67,7 +71,7 @@ def main():
     best = max(rows, key=lambda r: r["distance"])
     print(json.dumps({"chosen": chosen["run"], "distance": chosen["distance"], "k": len(rows),
                       "mean_distance_of_runs": float(np.mean([r["distance"] for r in rows])),
-                      "chose_the_farthest": chosen is best, "reward_model": args.reward_model,
+                      "chose_the_farthest": chosen is best, "reward_model": args.reward_model, "mean_action": args.mean_action,
                       "command": "python " + " ".join(sys.argv)}))  # fmt: skip
 
 

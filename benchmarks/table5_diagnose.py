@@ -184,8 +184,9 @@ def probe_report(ensemble, demos, num_train, names, env_id, seed):
     }
 
 
-def rollout(agent, obs_rms, env_id, episodes, seed):
-    """Stochastic episodes as trex_mujoco.evaluate_policy rolls them out, keeping states, raw actions and rewards."""
+def rollout(agent, obs_rms, env_id, episodes, seed, mean_action=False):
+    """Stochastic episodes as trex_mujoco.evaluate_policy rolls them out, keeping states, raw actions and rewards
+    (mean_action: the policy's mean action, without its Gaussian noise)."""
     env = tm.make_env(env_id)()
     generator = torch.Generator().manual_seed(seed)
     out = []
@@ -195,7 +196,8 @@ def rollout(agent, obs_rms, env_id, episodes, seed):
         while not done:
             with torch.inference_mode():
                 mean = agent.actor_mean(torch.as_tensor(obs_rms.normalize(obs[None]), dtype=torch.float32))
-                action = (mean + agent.actor_logstd.exp() * torch.randn(mean.shape, generator=generator)).numpy()[0]
+                noise = 0.0 if mean_action else agent.actor_logstd.exp() * torch.randn(mean.shape, generator=generator)
+                action = (mean + noise).numpy()[0]
             obs, reward, terminated, truncated, info = env.step(np.clip(action, env.action_space.low, env.action_space.high))
             states.append(obs)
             raw_actions.append(action)
