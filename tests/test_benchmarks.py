@@ -637,3 +637,16 @@ def test_select_by_learned_return_chooses_the_committed_hop_over_a_dive_on_their
     assert rows[1]["learned_return"] > 3 * rows[0]["learned_return"] and rows[0]["mean_episode_length"] < 200  # a dive
     result = run_script("benchmarks/select_by_learned_return.py", hop, str(tmp_path), *reward, cwd=tmp_path)
     assert result.returncode == 1 and result.stderr.strip().splitlines()[-1].startswith(f"error: {tmp_path} has no results")
+
+
+def test_select_by_learned_return_mean_action_keeps_the_hop_up_and_prefers_it_to_a_stand(tmp_path):
+    hop = os.path.join(REPO, "docs", "results", "hopper_levers", "Hopper-v5__trex__s1__gt__r1__ppo1")
+    stand = os.path.join(REPO, "docs", "results", "hopper_optimiser", "Hopper-v5__trex__s1__gt__r1__ppo11")
+    reward = os.path.join(REPO, "docs", "results", "hopper_levers", "Hopper-v5__trex__s1__gt__r1", "reward_model.pt")
+    args = [stand, hop, "--reward-model", reward, "--mean-action"]
+    result = run_script("benchmarks/select_by_learned_return.py", *args, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    stand_row, hop_row, choice = [json.loads(line) for line in result.stdout.splitlines()]
+    # without its noise the hop stays up for the whole 1,000 steps and r_hat rates it above the stand
+    assert hop_row["mean_episode_length"] == 1000 and hop_row["learned_return"] > 1.1 * stand_row["learned_return"]
+    assert choice["chosen"] == hop and choice["mean_action"]
