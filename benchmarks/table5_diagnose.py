@@ -185,8 +185,8 @@ def probe_report(ensemble, demos, num_train, names, env_id, seed):
 
 
 def rollout(agent, obs_rms, env_id, episodes, seed, mean_action=False):
-    """Stochastic episodes as trex_mujoco.evaluate_policy rolls them out, keeping states, raw actions and rewards
-    (mean_action: the policy's mean action, without its Gaussian noise)."""
+    """Episodes as trex_mujoco.evaluate_policy rolls them out, stochastic (mean_action: the policy's mean action,
+    without its Gaussian noise), keeping states, raw actions and rewards."""
     env = tm.make_env(env_id)()
     generator = torch.Generator().manual_seed(seed)
     out = []
