@@ -154,6 +154,8 @@ def load(script, commit=None):
             f.write(source)
     if name in sys.modules:
         return sys.modules[name]
+    if os.path.dirname(os.path.join(REPO, script)) not in sys.path:  # as `python script` puts its folder first
+        sys.path.insert(0, os.path.dirname(os.path.join(REPO, script)))
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module
