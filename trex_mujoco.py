@@ -122,6 +122,8 @@ class Args:
     """PPO clip range"""
     ent_coef: float = 0.0
     """entropy bonus"""
+    init_logstd: float = 0.0
+    """initial log-std of the Gaussian policy (CleanRL and the authors' code: 0)"""
     vf_coef: float = 0.5
     """value loss weight"""
     max_grad_norm: float = 0.5
@@ -429,7 +431,7 @@ def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
 
 
 class Agent(nn.Module):
-    def __init__(self, obs_dim, act_dim):
+    def __init__(self, obs_dim, act_dim, init_logstd=0.0):
         super().__init__()
         self.critic = nn.Sequential(
             layer_init(nn.Linear(obs_dim, 64)),
@@ -445,7 +447,7 @@ class Agent(nn.Module):
             nn.Tanh(),
             layer_init(nn.Linear(64, act_dim), std=0.01),
         )
-        self.actor_logstd = nn.Parameter(torch.zeros(1, act_dim))
+        self.actor_logstd = nn.Parameter(torch.full((1, act_dim), init_logstd))
 
     def get_value(self, x):
         return self.critic(x)
@@ -539,7 +541,7 @@ def train_ppo(ensemble, demo_states, obs_dim, act_dim, args, run_dir, writer):
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
     num_iterations = args.total_timesteps // batch_size
-    agent = Agent(obs_dim, act_dim)
+    agent = Agent(obs_dim, act_dim, args.init_logstd)  # T-REX: --init-logstd
     optimizer = optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)  # speed: one call
     obs_rms, return_rms = RunningMeanStd((obs_dim,)), RunningMeanStd(())  # Baselines: VecNormalize
     learned_reward = LearnedReward(ensemble, args.rl_reward, args.ctrl_cost, args.centre_reward, demo_states)  # T-REX
