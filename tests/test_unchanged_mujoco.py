@@ -23,7 +23,7 @@ TINY += "--num-minibatches 8 --eval-episodes 2 --save-every 1"
 RUNS = {  # name -> arguments
     "halfcheetah": f"--env HalfCheetah-v5 --stage 1 --total-timesteps 2048 {TINY}",
     "hopper_options": f"--env Hopper-v5 --stage 2 --ranking noisy --noise-swaps 2 --snippet-mode window --snippet-len 30 "
-    f"--rl-reward running_std --bootstrap-truncated --seed 3 --total-timesteps 1024 {TINY}",
+    f"--rl-reward running_std --bootstrap-truncated --init-logstd 0.5 --seed 3 --total-timesteps 1024 {TINY}",
     "loaded_reward": "--env HalfCheetah-v5 --stage 1 --reward-only --reward-model runs/halfcheetah/reward_model.pt",
 }
 TIMINGS = {"wall_time_s", "cpu_time_s", "phase_wall_time_s", "command", "args"}
