@@ -17,11 +17,10 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
-import torch
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from table5_diagnose import rollout  # noqa: E402
+from table5_diagnose import load_policy, rollout  # noqa: E402
 
 import trex_mujoco as tm  # noqa: E402
 
@@ -49,17 +48,6 @@ def cos_tilt(env_id, obs):
     if env_id == "Ant-v5":
         return 1.0 - 2.0 * (obs[:, 2] ** 2 + obs[:, 3] ** 2)
     return np.cos(obs[:, 1])
-
-
-def load_policy(path):
-    """A trex_mujoco.py policy.pt as (agent, obs_rms)."""
-    saved = torch.load(path, map_location="cpu", weights_only=False)
-    weights = saved["agent"]
-    agent = tm.Agent(weights["actor_mean.0.weight"].shape[1], weights["actor_mean.4.weight"].shape[0])
-    agent.load_state_dict(weights)
-    obs_rms = tm.RunningMeanStd()
-    obs_rms.load_state_dict(saved["obs_rms"])
-    return agent, obs_rms
 
 
 def policy_gait(env_id, path, episodes, seed):

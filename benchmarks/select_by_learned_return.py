@@ -17,8 +17,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from demo_gait import load_policy  # noqa: E402
-from table5_diagnose import rollout  # noqa: E402
+from table5_diagnose import load_policy, rollout  # noqa: E402
 
 import trex_mujoco as tm  # noqa: E402
 

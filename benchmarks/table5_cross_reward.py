@@ -38,11 +38,7 @@ def main():
     demos = tm.load_demos(os.path.join(tm.REPO_DIR, "demos", "HalfCheetah-v5.npz"), "HalfCheetah-v5")
     n = tm.STAGES["HalfCheetah-v5"][stage - 1]
     ens = tm.load_reward_model(os.path.join(reward_dir, "reward_model.pt"), "HalfCheetah-v5", 17)
-    saved = torch.load(os.path.join(policy_dir, "policy.pt"), map_location="cpu", weights_only=False)
-    agent = tm.Agent(17, 6)
-    agent.load_state_dict(saved["agent"])
-    rms = tm.RunningMeanStd((17,))
-    rms.load_state_dict(saved["obs_rms"])
+    agent, rms = td.load_policy(os.path.join(policy_dir, "policy.pt"))
     pol = np.concatenate([e["obs"] for e in td.rollout(agent, rms, "HalfCheetah-v5", 2, 1017)])
     std = ens.member_std.numpy()
 

@@ -184,6 +184,17 @@ def probe_report(ensemble, demos, num_train, names, env_id, seed):
     }
 
 
+def load_policy(path):
+    """A trex_mujoco.py policy.pt as (agent, obs_rms)."""
+    saved = torch.load(path, map_location="cpu", weights_only=False)
+    weights = saved["agent"]
+    agent = tm.Agent(weights["actor_mean.0.weight"].shape[1], weights["actor_mean.4.weight"].shape[0])
+    agent.load_state_dict(weights)
+    obs_rms = tm.RunningMeanStd()
+    obs_rms.load_state_dict(saved["obs_rms"])
+    return agent, obs_rms
+
+
 def rollout(agent, obs_rms, env_id, episodes, seed, mean_action=False):
     """Episodes as trex_mujoco.evaluate_policy rolls them out, stochastic (mean_action: the policy's mean action,
     without its Gaussian noise), keeping states, raw actions and rewards."""
@@ -356,13 +367,7 @@ def main():
     fig, ax = plt.subplots(figsize=(6, 4.5))
     policy_path = os.path.join(args.run_dir, "policy.pt")
     if os.path.exists(policy_path):
-        saved = torch.load(policy_path, map_location="cpu", weights_only=False)
-        with tm.make_env(args.env)() as probe:
-            act_dim = probe.action_space.shape[0]
-        agent = tm.Agent(obs_dim, act_dim)
-        agent.load_state_dict(saved["agent"])
-        obs_rms = tm.RunningMeanStd((obs_dim,))
-        obs_rms.load_state_dict(saved["obs_rms"])
+        agent, obs_rms = load_policy(policy_path)
         pol, eps, r_sets = policy_report(ensemble, agent, obs_rms, args, demos, num_train, names)
         results["policy"] = pol
         ax.scatter(
