@@ -151,6 +151,13 @@ def test_time_ranking_follows_checkpoints_not_returns():
     assert tm.total_order_correctness(order, [d.true_return for d in demos]) == pytest.approx(1 / 3)
 
 
+def test_hopper_time_order_is_its_true_order_at_stages_1_and_2_so_both_rankings_learn_the_same_reward_there():
+    demos = tm.load_demos(SHIPPED["Hopper-v5"], "Hopper-v5")
+    for n in tm.STAGES["Hopper-v5"][:2]:
+        assert tm.rank_demos(demos[:n], "time", 0, None) == tm.rank_demos(demos[:n], "gt", 0, None) == list(range(n))
+    assert tm.rank_demos(demos[:18], "time", 0, None) != list(range(18))  # stage 3: it is not
+
+
 # ---- the stacked ensemble equals K separately trained nets ----
 def test_stacked_ensemble_trains_like_separate_members():
     demos = tm.load_demos(SHIPPED["Hopper-v5"], "Hopper-v5")[:4]
