@@ -49,6 +49,7 @@ PAPER = {
 METHODS = ("T-REX", "T-REX (time-ordered)", "BCO", "GAIL")  # in PAPER's order after the best demo
 STAGE_SIZES = {"HalfCheetah-v5": (9, 12, 24), "Hopper-v5": (9, 12, 18), "Ant-v5": (12, 40)}  # paper §5.1
 PAPER_GT = {"HalfCheetah-v5": 199.11, "Hopper-v5": 15.94, "Ant-v5": 182.23}  # paper Table 5, "Best w/ GT Reward"
+STILL = 1.5  # a MuJoCo run that stands still or falls moves less far forward (Hopper's dives: about 1.1)
 CURVE_WINDOW = 100_000  # an Atari run's learning_curve.json: its training games' means per this many agent steps
 
 
@@ -303,12 +304,16 @@ def table5(folders):
     beats = [c for c in ran if np.mean(trials[("T-REX", *c)]) > best_demo[c]]
     paper_beats = [c for c, row in PAPER.items() if row[1] > row[0]]  # every cell but Ant stage 2
     print(f"\nT-REX beats the best demo in {len(beats)} of the {len(ran)} cells it ran in (paper: {len(paper_beats)} of 8)")
-    below = [
-        f"{env} stage {stage}{m[5:]} {sum(d < best_demo[(env, stage)] for d in runs)} of {len(runs)}"
+    split = [
+        f"{env} stage {stage}{m[5:]} {sum(d >= best_demo[(env, stage)] for d in runs)} / "
+        f"{sum(STILL <= d < best_demo[(env, stage)] for d in runs)} / {sum(d < STILL for d in runs)}"
         for (m, env, stage), runs in sorted(run_means.items(), key=lambda item: item[0][1:])
         if "T-REX" in m
     ]
-    print("\nT-REX runs whose mean distance is below the best demo's (they stand still or fall): " + "; ".join(below))
+    print(
+        f"\nT-REX runs by mean distance, past the best demo / forward but short of it / under {STILL} forward "
+        "(they stand still, fall or go back): " + "; ".join(split)
+    )
 
     def cpu(r):
         return f"{r['cpu_time_s'] / 60:.0f} min" if r and r.get("cpu_time_s") else "—"

@@ -203,10 +203,11 @@ def test_table5_pools_every_rollout_of_a_cell_and_refuses_mixed_configurations(t
     result = run_script("docs/collect_results.py", "--table5", str(tmp_path), str(other / "d"), cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     assert "4.00 (2.00), n=5, 2.0×" in result.stdout
-    assert "(they stand still or fall): Hopper-v5 stage 1 0 of 3" in result.stdout  # a's mean, 2.0, is not below 2.0
+    assert "(they stand still, fall or go back): Hopper-v5 stage 1 3 / 0 / 0" in result.stdout  # a: 2.0 = best demo
     _results(other, "f", policy={"distances": [0.0]}, args={"seed": 5, "run_name": "f", "ctrl_cost": 0.1})
+    _results(other, "g", policy={"distances": [1.5]}, args={"seed": 6, "run_name": "g", "ctrl_cost": 0.1})
     result = run_script("docs/collect_results.py", "--table5", str(tmp_path), str(other), cwd=tmp_path)
-    assert "(they stand still or fall): Hopper-v5 stage 1 1 of 4" in result.stdout
+    assert "(they stand still, fall or go back): Hopper-v5 stage 1 3 / 1 / 1" in result.stdout
     _results(other, "e", algo="bco", policy={"distances": [1.0]}, args={}, demos={"best_distance": 3.0})
     result = run_script("docs/collect_results.py", "--table5", str(tmp_path), str(other / "e"), cwd=tmp_path)
     assert result.returncode == 1 and "learned from other demos than an earlier run of its cell" in result.stderr
