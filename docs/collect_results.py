@@ -225,10 +225,11 @@ PER_RUN_ARGS = {"seed", "run_name", "reward_model", "resume", "ranking", "reward
 
 def run_config(r):
     """A T-REX run's options but the per-run ones, with its demos' trajectories in place of the file's path and the
-    control-penalty weight it used (early runs recorded None for "the env's weight")."""
+    control-penalty weight it used (early runs recorded None for "the env's weight"), and the initial log-std."""
     config = {k: v for k, v in r["args"].items() if k not in PER_RUN_ARGS}
     config["demos"] = r["demos"]
     config["ctrl_cost"] = r.get("ctrl_cost", config.get("ctrl_cost"))
+    config.setdefault("init_logstd", 0.0)  # the runs that predate --init-logstd used its default
     return config
 
 

@@ -206,8 +206,14 @@ def test_table5_pools_every_rollout_of_a_cell_and_refuses_mixed_configurations(t
     assert "(they stand still, fall or go back): Hopper-v5 stage 1 3 / 0 / 0" in result.stdout  # a: 2.0 = best demo
     _results(other, "f", policy={"distances": [0.0]}, args={"seed": 5, "run_name": "f", "ctrl_cost": 0.1})
     _results(other, "g", policy={"distances": [1.5]}, args={"seed": 6, "run_name": "g", "ctrl_cost": 0.1})
+    # a run that predates --init-logstd pools with one at its default, 0
+    _results(other, "h", policy={"distances": [4.0]}, args={"seed": 7, "run_name": "h", "ctrl_cost": 0.1, "init_logstd": 0.0})
     result = run_script("docs/collect_results.py", "--table5", str(tmp_path), str(other), cwd=tmp_path)
-    assert "(they stand still, fall or go back): Hopper-v5 stage 1 3 / 1 / 1" in result.stdout
+    assert "(they stand still, fall or go back): Hopper-v5 stage 1 4 / 1 / 1" in result.stdout
+    logstd = {"seed": 8, "run_name": "i", "ctrl_cost": 0.1, "init_logstd": 0.5}
+    _results(tmp_path / "logstd", "i", policy={"distances": [4.0]}, args=logstd)
+    result = run_script("docs/collect_results.py", "--table5", str(tmp_path), str(tmp_path / "logstd" / "i"), cwd=tmp_path)
+    assert result.returncode == 1 and "differ in --init-logstd:" in result.stderr
     _results(other, "e", algo="bco", policy={"distances": [1.0]}, args={}, demos={"best_distance": 3.0})
     result = run_script("docs/collect_results.py", "--table5", str(tmp_path), str(other / "e"), cwd=tmp_path)
     assert result.returncode == 1 and "learned from other demos than an earlier run of its cell" in result.stderr
